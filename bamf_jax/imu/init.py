@@ -27,7 +27,8 @@ The four steps, with step (1) done by the caller:
 Failure is a status (``InitStatus``), never silent garbage:
 * TOO_FEW_KEYFRAMES: fewer than ``min_keyframes`` keyframes or valid intervals;
 * NO_MOTION: the scale is not observable: its 1-σ relative uncertainty from the Gauss-Newton
-  Hessian at the solution exceeds ``max_scale_sigma`` (no translation / acceleration);
+  Hessian at the solution exceeds ``max_scale_sigma`` (no translation / acceleration). Not
+  with ``InitConfig.known_scale`` (metric stereo vision), where the scale is not estimated;
 * NOT_CONVERGED: the solver failed or produced non-finite values.
 
 Traced: poses, IMU samples, masks, validity, noise, priors. Static: K, capacity, ``InitConfig``.
@@ -92,6 +93,11 @@ class InitConfig:
     atol: float = flax.struct.field(pytree_node=False, default=1e-6)
     max_scale_sigma: float = flax.struct.field(pytree_node=False, default=0.05)
     """NO_MOTION when the relative 1-σ of the scale exceeds this."""
+    known_scale: bool = flax.struct.field(pytree_node=False, default=False)
+    """The vision poses are already metric (a stereo or cross-camera rig): the scale is held at
+    1 and not estimated. Gravity is then observable without any motion (a static start, or
+    constant velocity, since metric velocities come from vision), so NO_MOTION is never
+    returned; a monocular rig needs ``False``."""
 
 
 @flax.struct.dataclass
@@ -276,11 +282,16 @@ def initialize_inertial(
     rows_v = rows_v.at[:, :, nv + 1 :].set(-dt_k[:, None, None] * I3[None])
     A = jnp.concatenate([rows_p, rows_v], axis=1)
     rhs = jnp.concatenate([Rdp * w_p[:, None], Rdv], axis=1)
+    if config.known_scale:  # s = 1: its column moves to the right-hand side
+        rhs = rhs.at[:, :3].add(-A[:, :3, nv])
+        A = A.at[:, :, nv].set(0.0)
     A = jnp.where(valid[:, None, None], A, 0.0).reshape(-1, nv + 4)
     rhs = jnp.where(vmask, rhs, 0.0).reshape(-1)
     z = jnp.linalg.lstsq(A, rhs)[0]
     s_lin = z[nv]
     s_lin = jnp.where(jnp.isfinite(s_lin) & (s_lin > 1e-3), s_lin, jnp.ones_like(s_lin))
+    if config.known_scale:
+        s_lin = jnp.ones_like(s_lin)
     up_lin = _normalize(-z[nv + 1 :])
     up_v = jnp.where(static_start, up_static, up_lin)
     R_wv0 = _rotation_aligning(up_v, jnp.array([0.0, 0.0, 1.0], dtype))
@@ -289,11 +300,15 @@ def initialize_inertial(
     v_lin = jnp.where(jnp.isfinite(z[:nv]), z[:nv], 0.0).reshape(K, 3)
     y0 = dict(
         v=jax.vmap(lambda x: R_wv0 @ x)(v_lin),
-        log_s=jnp.log(s_lin),
         dth=jnp.zeros(2, dtype),
         ba=ba_center,
         bg=bg_est,
     )
+    if not config.known_scale:
+        y0["log_s"] = jnp.log(s_lin)
+
+    def scale_of(y):
+        return jnp.exp(y["log_s"]) if "log_s" in y else jnp.ones((), dtype)
 
     def R_wv_of(y):
         return jaxlie.SO3.exp(jnp.concatenate([y["dth"], jnp.zeros(1, dtype)])) @ R_wv0
@@ -301,7 +316,7 @@ def initialize_inertial(
     def residuals(y, args):
         pims_, Ls = args
         R_wv = R_wv_of(y)
-        s = jnp.exp(y["log_s"])
+        s = scale_of(y)
         T_w_b = _world_poses(R_wv, R_v_b, p_v, 1.0)
         bias = jnp.concatenate([y["ba"], y["bg"]])
         Ti = jax.tree.map(lambda x: x[:-1], T_w_b)
@@ -324,7 +339,7 @@ def initialize_inertial(
         # perturbations, σ_rot [rad], σ_pos [m metric]) through the residual Jacobians and add it
         # to the IMU covariance, else b_a and gravity absorb the vision noise.
         R_wv = R_wv_of(y)
-        s = jnp.exp(y["log_s"])
+        s = scale_of(y)
         T_w_b = _world_poses(R_wv, R_v_b, p_v, 1.0)
         bias = jnp.concatenate([y["ba"], y["bg"]])
         sig = jnp.concatenate(
@@ -366,12 +381,15 @@ def initialize_inertial(
     H = J.T @ J
     n = flat.shape[0]
     ridge = 1e-9 * jnp.trace(H) / n + jnp.finfo(dtype).tiny
-    e_s = ravel_pytree(jax.tree.map(jnp.zeros_like, y) | {"log_s": jnp.ones((), dtype)})[0]
-    scale_sigma = jnp.sqrt(jnp.maximum(e_s @ jnp.linalg.solve(H + ridge * jnp.eye(n, dtype=dtype), e_s), 0.0))
+    if config.known_scale:
+        scale_sigma = jnp.zeros((), dtype)
+    else:
+        e_s = ravel_pytree(jax.tree.map(jnp.zeros_like, y) | {"log_s": jnp.ones((), dtype)})[0]
+        scale_sigma = jnp.sqrt(jnp.maximum(e_s @ jnp.linalg.solve(H + ridge * jnp.eye(n, dtype=dtype), e_s), 0.0))
 
     # --- step 4: hand-over -----------------------------------------------------------------------
     R_wv = R_wv_of(y)
-    s = jnp.exp(y["log_s"])
+    s = scale_of(y)
     T_w_b = _world_poses(R_wv, R_v_b, p_v, s)
     bias = jnp.concatenate([y["ba"], y["bg"]])
     finite = jnp.all(jnp.isfinite(flat))

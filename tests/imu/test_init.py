@@ -8,7 +8,7 @@ import jaxlie
 import numpy as np
 import pytest
 
-from bamf_jax.imu import ImuNoise, InitStatus, initialize_inertial, slice_intervals, static_gravity_and_accel_bias
+from bamf_jax.imu import ImuNoise, InitConfig, InitStatus, initialize_inertial, slice_intervals, static_gravity_and_accel_bias
 
 from ._synth import Trajectory, imu_stream, vision_poses
 
@@ -16,15 +16,16 @@ NOISE = ImuNoise(1.6968e-4, 2.0e-3, 1.9393e-5, 3.0e-3)  # EuRoC densities
 BIAS = np.array([0.05, -0.03, 0.08, 0.01, -0.02, 0.015])  # [b_a, b_g]
 K, CAPACITY, WRONG_SCALE = 20, 64, 0.6
 _init = jax.jit(initialize_inertial)
+_init_cfg = jax.jit(initialize_inertial, static_argnames=("config",))
 
 
-def _sequence(static_s, seed, amp=1.5, rot_amp=1.0):
+def _sequence(static_s, seed, amp=1.5, rot_amp=1.0, vision_scale=WRONG_SCALE):
     rng = np.random.default_rng(seed)
     tr = Trajectory(static_s=static_s, amp=amp, rot_amp=rot_amp)
     ts, g, a = imu_stream(tr, 5.5, bias=BIAS, noise=NOISE, rng=rng)
     kf = (np.arange(K) * 250_000_000 + 100_000_000).astype(np.int64)  # 4 Hz keyframes, off-sample
     iv = slice_intervals(ts, g, a, kf, CAPACITY)
-    R_v, p_v, R_vw = vision_poses(tr, kf, WRONG_SCALE, rot_noise=1e-3, pos_noise=3e-3, rng=rng)
+    R_v, p_v, R_vw = vision_poses(tr, kf, vision_scale, rot_noise=1e-3, pos_noise=3e-3, rng=rng)
     T = jaxlie.SE3.from_rotation_and_translation(
         jaxlie.SO3.from_matrix(jnp.asarray(R_v, jnp.float32)), jnp.asarray(p_v, jnp.float32)
     )
@@ -59,6 +60,22 @@ def test_no_motion_is_a_status():
     out = _init(T, iv, NOISE)
     assert int(out.status) == InitStatus.NO_MOTION
     assert bool(out.static_start)
+
+
+@pytest.mark.parametrize("static_s", [1.0, 100.0], ids=["static_start", "static_throughout"])
+def test_known_scale_initialises_without_motion(static_s):
+    """Metric (stereo) vision: the scale stays 1 and gravity comes from the static accelerometer
+    mean, so a rig that stands still the whole window still initialises (where the monocular
+    problem is NO_MOTION, test above)."""
+    T, iv, R_vw = _sequence(static_s, seed=1, vision_scale=1.0)
+    out = _init_cfg(T, iv, NOISE, config=InitConfig(known_scale=True))
+    assert int(out.status) == InitStatus.OK
+    assert float(out.scale) == 1.0 and float(out.scale_sigma) == 0.0
+    assert bool(out.static_start)
+    assert _gravity_error_deg(out, R_vw) < 0.5
+    assert np.linalg.norm(np.asarray(out.bias[3:]) - BIAS[3:]) < 0.1 * np.linalg.norm(BIAS[3:])
+    if static_s > 10:
+        assert float(np.max(np.linalg.norm(np.asarray(out.velocities), axis=1))) < 0.05
 
 
 def test_too_few_keyframes_is_a_status():
