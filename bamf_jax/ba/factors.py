@@ -153,6 +153,14 @@ class Factors:
     ``eta`` (N, C, h, w): per-pixel inverse-depth damping (DROID's GraphAgg ``eta``; the
     frontend passes ``0.2·eta_net``, droid_spec §d.4). ``None`` means zero; ``BAConfig.eta_eps``
     (1e-7, DROID ``geom/ba.py`` L91) is always added.
+
+    ``disp_info`` (N, C, h, w) ≥ 0: the information (1/σ², in the BA's whitened units, e.g.
+    ``BAStats.disp_information`` of the solve that estimated it) of each inverse depth of the
+    depth maps held fixed (``state.disp_fixed``); ignored for free ones. A fixed depth is then
+    treated as uncertain (errors in variables): each pixel's weights are scaled by
+    I / (I + Σ_c w_c J_z,c²), the isotropic bound of the marginal of a depth with prior
+    information I, so a depth that was never observed with parallax (I ≈ 0) no longer pulls
+    the poses. ``None``: fixed depths are exact (DROID).
     """
 
     reproj: ReprojFactors | None = None
@@ -160,6 +168,7 @@ class Factors:
     relpose: RelPoseFactors | None = None
     priors: PosePriors | None = None
     eta: jax.Array | None = None
+    disp_info: jax.Array | None = None
 
 
 def gtsam_to_jaxlie_information(info_rot_trans: np.ndarray) -> np.ndarray:

@@ -83,10 +83,23 @@ def _weights(edges: ReprojFactors, r, ok, weight_scale, huber_delta):
     return r, w, ok
 
 
+def _fixed_depth_scale(state: BAState, edges: ReprojFactors, wt, Jz, disp_info):
+    """(E, h, w, 1) factor I / (I + Σ_c w_c J_z,c²) for edges from fixed depth maps (1 elsewhere)."""
+    c = state.disps.shape[1]
+    ca = jnp.clip(edges.ca, 0, max(c - 1, 0))
+    info = jnp.maximum(disp_info[edges.ii, ca], 0.0)  # (E, h, w)
+    fixed = state.disp_fixed[edges.ii][:, None, None]
+    wj = jnp.sum(wt * Jz * Jz, -1)
+    scale = jnp.where(wj > 0, info / jnp.where(wj > 0, info + wj, 1.0), 1.0)
+    return jnp.where(fixed, scale, 1.0)[..., None]
+
+
 def linearize_edges(
-    rig: Rig, state: BAState, edges: ReprojFactors, weight_scale: float, huber_delta: float | None
+    rig: Rig, state: BAState, edges: ReprojFactors, weight_scale: float, huber_delta: float | None, disp_info=None
 ) -> EdgeTerms:
-    """Residuals, Jacobians and weights of every edge at ``state`` (per-edge h×w blocks)."""
+    """Residuals, Jacobians and weights of every edge at ``state`` (per-edge h×w blocks).
+
+    ``disp_info``: see ``Factors.disp_info`` (uncertain fixed depths)."""
     check_shapes(rig, state, edges)
     e = edges.capacity
     n, c, h, w_ = state.disps.shape
@@ -94,6 +107,8 @@ def linearize_edges(
     inputs = _edge_inputs(rig, state, edges)
     uv_j, ok, Ji, Jj, Jz = jax.vmap(reproject_jacobians, in_axes=(0, 0, 0, 0, 0, 0, 0, None))(*inputs, uv_i)
     r, wt, ok = _weights(edges, edges.target - uv_j, ok, weight_scale, huber_delta)
+    if disp_info is not None:
+        wt = wt * _fixed_depth_scale(state, edges, wt, jnp.where(ok[..., None], Jz, 0.0), disp_info)
     m = ok[..., None]
     Ji = jnp.where(m[..., None], Ji, 0.0)
     Jj = jnp.where(m[..., None], Jj, 0.0)
@@ -115,9 +130,12 @@ def linearize_edges(
 
 
 def edge_cost(
-    rig: Rig, state: BAState, edges: ReprojFactors, weight_scale: float, huber_delta: float | None
+    rig: Rig, state: BAState, edges: ReprojFactors, weight_scale: float, huber_delta: float | None, disp_info=None
 ) -> jax.Array:
-    """½ Σ w r² over all edges at ``state`` (IRLS weights evaluated at ``state``), no Jacobians."""
+    """½ Σ w r² over all edges at ``state`` (IRLS weights evaluated at ``state``), no Jacobians
+    (except for the depth-uncertainty weights when ``disp_info`` is given)."""
+    if disp_info is not None:
+        return terms_cost(linearize_edges(rig, state, edges, weight_scale, huber_delta, disp_info))
     uv_i = rig.camera(0).pixel_grid()
     uv_j, ok = jax.vmap(reproject, in_axes=(0, 0, 0, 0, 0, 0, 0, None))(*_edge_inputs(rig, state, edges), uv_i)
     r, w, _ = _weights(edges, edges.target - uv_j, ok, weight_scale, huber_delta)

@@ -100,6 +100,8 @@ class BAStats:
     ``step_norm`` (iters,): |Δx| of the reduced step. ``n_residuals``: weighted pixels with
     a valid projection at the last linearisation. ``n_invalid``: weighted pixels of valid edges
     whose projection was invalid. ``n_pairs``: same-depth-map edge pairs. ``status``: ``Status`` bits.
+    ``disp_information`` (N, C, h, w): Σ w J_z² of each inverse depth at the last linearisation
+    (its Gauss-Newton information with the poses held, without damping; 0 where unobserved).
     """
 
     cost: jax.Array
@@ -108,6 +110,7 @@ class BAStats:
     n_invalid: jax.Array
     n_pairs: jax.Array
     status: jax.Array
+    disp_information: jax.Array
 
 
 def _imu():
@@ -135,7 +138,7 @@ def _linearize(rig, state, factors, cfg):
     nb = block_size(cfg.inertial)
     blocks, cost, t = [], jnp.zeros((), state.v.dtype), None
     if factors.reproj is not None:
-        t = linearize_edges(rig, state, factors.reproj, cfg.weight_scale, cfg.huber_delta)
+        t = linearize_edges(rig, state, factors.reproj, cfg.weight_scale, cfg.huber_delta, factors.disp_info)
         blocks.append(schur.edge_pose_blocks(t, nb))
         cost = cost + terms_cost(t)
     for fac, lin in (
@@ -154,7 +157,7 @@ def total_cost(rig: Rig, state: BAState, factors: Factors, config: "BAConfig") -
     """½ Σ of all whitened squared residuals at ``state`` (no Jacobians)."""
     cost = jnp.zeros((), state.v.dtype)
     if factors.reproj is not None:
-        cost = cost + edge_cost(rig, state, factors.reproj, config.weight_scale, config.huber_delta)
+        cost = cost + edge_cost(rig, state, factors.reproj, config.weight_scale, config.huber_delta, factors.disp_info)
     if factors.relpose is not None:
         cost = cost + rp.relpose_cost(state, factors.relpose)
     if factors.priors is not None:
@@ -173,7 +176,7 @@ def _eta(state: BAState, factors: Factors, cfg: BAConfig):
 
 
 def gn_step(rig: Rig, state: BAState, factors: Factors, config: BAConfig, dense: bool = False):
-    """One damped Gauss-Newton iteration -> (new state, (cost, |Δx|, ok, n_valid, n_invalid, n_pairs)).
+    """One damped Gauss-Newton iteration -> (new state, (cost, |Δx|, ok, n_valid, n_invalid, n_pairs, disp_information)).
 
     ``dense=True`` solves the full normal equations instead of the Schur complement (baseline).
     """
@@ -188,7 +191,9 @@ def gn_step(rig: Rig, state: BAState, factors: Factors, config: BAConfig, dense:
     dz = None
     zero = jnp.zeros((), jnp.int32)
     n_valid, n_invalid, n_pairs = zero, zero, zero
+    info = jnp.zeros((n * c, h * w), state.disps.dtype)
     if t is not None:
+        info = info.at[t.slot].add(jnp.einsum("epc,epc,epc->ep", t.w, t.Jz, t.Jz))
         slot_fixed = jnp.repeat(state.disp_fixed, c)
         eta = _eta(state, factors, cfg)
         n_valid, n_invalid = t.n_valid.astype(jnp.int32), t.n_invalid.astype(jnp.int32)
@@ -207,7 +212,7 @@ def gn_step(rig: Rig, state: BAState, factors: Factors, config: BAConfig, dense:
         dx, ok = schur.solve_reduced(S, g, fixed)
     dx = jnp.where(ok, dx, 0.0)
     new = retract(state, dx, dz, cfg.inertial, cfg.disp_min)
-    return new, (cost, jnp.linalg.norm(dx), ok, n_valid, n_invalid, n_pairs)
+    return new, (cost, jnp.linalg.norm(dx), ok, n_valid, n_invalid, n_pairs, info.reshape(n, c, h, w))
 
 
 @functools.partial(jax.jit, static_argnames=("config", "dense"))
@@ -223,7 +228,7 @@ def solve(rig: Rig, state: BAState, factors: Factors, config: BAConfig = BAConfi
         s2, out = gn_step(rig, s, factors, cfg, dense)
         return s2, out
 
-    final, (costs, norms, oks, n_valid, n_invalid, n_pairs) = jax.lax.scan(body, state, None, length=cfg.iters)
+    final, (costs, norms, oks, n_valid, n_invalid, n_pairs, info) = jax.lax.scan(body, state, None, length=cfg.iters)
     final_cost = total_cost(rig, final, factors, cfg)
     has = _has_residuals(state, factors)
     final = jax.tree.map(lambda a, b: jnp.where(has, a, b), final, state)
@@ -241,6 +246,7 @@ def solve(rig: Rig, state: BAState, factors: Factors, config: BAConfig = BAConfi
         n_invalid=n_invalid[-1],
         n_pairs=n_pairs[-1],
         status=status.astype(jnp.int32),
+        disp_information=info[-1],
     )
     return final, stats
 

@@ -115,7 +115,12 @@ def make_provider(name: str, seq: Sequence, prep: Prepared, weights: str | None 
     if name == "classical":
         from bamf_jax.flow import ClassicalFlow
 
-        return ClassicalFlow(lens_masks(prep.rig), stride=cfg.stride, **kw)
+        # Warm start (DIS measures only the residual to the predicted reprojection) where the
+        # prediction is trustworthy: in VIO the gyroscope predicts the rotation, which is most
+        # of the flow in fast turns (Hilti exp06 at 20 Hz: 1.13% -> 0.30% ATE over 20 s). In VO
+        # the constant-velocity guess can be far off, and a wrong warm start locks DIS onto
+        # wrong matches that pass the consistency check.
+        return ClassicalFlow(lens_masks(prep.rig), stride=cfg.stride, **{"warm_start": cfg.mode == "vio", **kw})
     if name == "oracle":
         from bamf_jax.flow import OracleFlow
 

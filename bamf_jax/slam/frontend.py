@@ -6,8 +6,8 @@ Per incoming frame (BAMF-SLAM §System Overview, DROID frontend §e):
    ``filter_thresh`` the frame is not a keyframe and only its pose relative to the last
    keyframe is recorded (filled in at the end, ``Trajectory filler``).
 2. *Keyframe insertion*: the new keyframe's state is predicted (IMU propagation once the IMU
-   is initialised, else a constant-velocity model), its depth maps start at the median inverse
-   depth of the previous keyframe.
+   is initialised, else a constant-velocity model with, in VIO, the gyroscope's rotation), its
+   depth maps start as the previous keyframe's confident depths warped to the predicted pose.
 3. *Tracking* (window of 1): only the new keyframe's state and depth maps are free; the
    previous keyframes are fixed; ``track_iters`` Gauss-Newton iterations.
 4. *Local BA* over the last ``window`` keyframes with ``fixed_priors`` older ones fixed;
@@ -31,6 +31,7 @@ import dataclasses
 import time
 from collections import defaultdict
 
+import cv2
 import jax
 import jax.numpy as jnp
 import jaxlie
@@ -162,6 +163,11 @@ class Frontend:
         self.buf_images = np.zeros((B, n_cam, H, W), np.uint8)
         self.buf_disps = np.ones((B, self.C, self.h, self.w), np.float32)
         self.buf_conf = np.zeros((B, self.C, self.h, self.w), np.float32)
+        # Gauss-Newton information of each inverse depth from the last BA that had it free:
+        # once a keyframe's depth is held fixed (a prior of the window), its edges are weighted
+        # by how well that depth was observed (``Factors.disp_info``), so the depth of a view
+        # that never saw parallax (a side camera during a static start) does not bias the poses.
+        self.buf_info = np.zeros((B, self.C, self.h, self.w), np.float32)
         self.free_slots = list(range(B))
         self.kfs: list[Keyframe] = []
         self.retired: list[RetiredKeyframe] = []
@@ -253,13 +259,14 @@ class Frontend:
 
     def _predict(self, last: Keyframe, ts_ns: int, pim=None):
         """Predicted (T_w_b (7,), v (3,)) at ``ts_ns``: IMU propagation once initialised, else a
-        constant-velocity model on the last two keyframes."""
+        constant-velocity model on the last two keyframes (in VIO with the gyroscope's rotation)."""
         if self.inertial:
             pim = pim if pim is not None else self._imu_between(last.ts_ns, ts_ns)
             if pim is not None:
                 T, v = kernels.imu_predict(pim, _se3(last.T_w_b), jnp.asarray(last.v, jnp.float32), jnp.asarray(last.bias, jnp.float32),
                                            jnp.asarray(self.gravity_w, jnp.float32), jnp.float32(self.scale))
                 return _np_se3(T), np.asarray(v, np.float64)
+        T = last.T_w_b.copy()
         if len(self.kfs) >= 2:
             # DROID's damped constant-velocity model (§e.3, motion_damping 0.5), extrapolating at
             # most one previous keyframe interval ahead.
@@ -267,8 +274,15 @@ class Frontend:
             dt_prev = (last.ts_ns - prev.ts_ns) * 1e-9
             alpha = (ts_ns - last.ts_ns) * 1e-9 / max(dt_prev, 1e-6)
             T = _interp_se3(prev.T_w_b, last.T_w_b, 1.0 + 0.5 * min(alpha, 1.0))
-            return T, last.v.copy()
-        return last.T_w_b.copy(), last.v.copy()
+        if self.cfg.mode == "vio":
+            # Before the IMU is initialised the gyroscope alone already gives the rotation
+            # (R_j = R_i ΔR_ij; body-relative, so valid in the vision frame too): fast turns
+            # are predicted instead of extrapolated.
+            pim = pim if pim is not None else self._imu_between(last.ts_ns, ts_ns)
+            if pim is not None:
+                R = kernels.imu_rotate(pim, _se3(last.T_w_b), jnp.asarray(last.bias, jnp.float32))
+                T = np.concatenate([np.asarray(R.wxyz, np.float64), T[4:]])
+        return T, last.v.copy()
 
     def _predict_relative(self, last: Keyframe, ts_ns: int) -> np.ndarray:
         T, _ = self._predict(last, ts_ns)
@@ -291,6 +305,7 @@ class Frontend:
         slot = self._alloc_slot()
         self.buf_images[slot] = images
         self.buf_conf[slot] = 0.0
+        self.buf_info[slot] = 0.0
         identity = np.array([1.0, 0, 0, 0, 0, 0, 0])
         if first:
             self.buf_disps[slot] = 1.0
@@ -304,8 +319,7 @@ class Frontend:
         pim = self._imu_between(last.ts_ns, ts_ns)
         T, v = self._predict(last, ts_ns, pim)
         kf = Keyframe(index, int(ts_ns), slot, T, v, last.bias.copy(), pim)
-        d = self.buf_disps[last.slot]
-        self.buf_disps[slot] = np.median(d.reshape(self.C, -1), axis=1)[:, None, None]
+        self.buf_disps[slot] = self._initial_disps(last, T)
         self.kfs.append(kf)
         # The prediction relative to the previous keyframe: the trajectory filler corrects the
         # non-keyframes in between by how far the optimised pose moved away from it.
@@ -324,6 +338,27 @@ class Frontend:
             self._retire(self.kfs[0], self.kfs[1])
             self.kfs.pop(0)
         self._trim_imu()
+
+    def _initial_disps(self, last: Keyframe, T_w_new: np.ndarray) -> np.ndarray:
+        """Depth maps of a new keyframe: the previous keyframe's confident depths warped to the
+        predicted pose (``kernels.warp_disps``), one-cell splatting gaps closed by a 3×3 max,
+        the remaining cells at the median of what landed (of the previous map if too little
+        did). A constant start (DROID: the mean of the last keyframes) leaves the depth of
+        views without a stereo partner to converge over many BA rounds, and a keyframe that
+        leaves the window before that turns its wrong depths into fixed priors."""
+        src = self.buf_disps[last.slot]
+        fallback = np.median(src.reshape(self.C, -1), axis=1)
+        mask = self.buf_conf[last.slot] > 0.5
+        warped = np.asarray(kernels.warp_disps(self.rig_grid, _se3(last.T_w_b), _se3(T_w_new), jnp.asarray(src),
+                                               jnp.asarray(mask)))
+        out = np.empty_like(src)
+        for c in range(self.C):
+            m = warped[c]
+            m = np.where(m > 0, m, cv2.dilate(m, np.ones((3, 3), np.uint8)))
+            landed = m > 0
+            fill = np.median(m[landed]) if landed.mean() > 0.1 else fallback[c]
+            out[c] = np.where(landed, m, fill)
+        return out
 
     def _check_tracking(self, kf: Keyframe, stats) -> None:
         conf = self.buf_conf[kf.slot]
@@ -446,6 +481,7 @@ class Frontend:
         v = np.concatenate([np.stack([k.v for k in kfs]), np.zeros((pad, 3))])
         bias = np.concatenate([np.stack([k.bias for k in kfs]), np.zeros((pad, 6))])
         disps = np.concatenate([self.buf_disps[[k.slot for k in kfs]], np.ones((pad, C, h, w), np.float32)])
+        disp_info = jnp.asarray(np.concatenate([self.buf_info[[k.slot for k in kfs]], np.zeros((pad, C, h, w), np.float32)]))
         pose_fixed = np.concatenate([~free, np.ones(pad, bool)])
         disp_fixed = np.concatenate([~disp_free, np.ones(pad, bool)])
         motion_fixed = pose_fixed.copy() if self.inertial else np.ones(N, bool)
@@ -481,11 +517,14 @@ class Frontend:
                 for e, (i, _, a, _) in enumerate(edges):
                     eta[i, a] = corr.eta[e]
                 eta = jnp.asarray(eta)
-            state, sol = solve(self.rig_grid, state, Factors(reproj=reproj, imu=imu, eta=eta), self._ba[self.cfg.mode == "vio"])
+            state, sol = solve(self.rig_grid, state, Factors(reproj=reproj, imu=imu, eta=eta, disp_info=disp_info),
+                               self._ba[self.cfg.mode == "vio"])
         # Confidence of each free depth map: the best weight of the edges leaving it.
         w0 = np.asarray(reproj.weight[..., 0])
+        info = np.asarray(sol.disp_information)
         for k in np.flatnonzero(disp_free):
             self.buf_conf[kfs[k].slot] = 0.0
+            self.buf_info[kfs[k].slot] = info[k]
         for e, (i, _, a, _) in enumerate(edges):
             if disp_free[i]:
                 s = kfs[i].slot
@@ -577,7 +616,11 @@ class Frontend:
             iv = slice_intervals(self.imu.ts_ns, self.imu.gyro, self.imu.accel, stamps, self.cfg.imu_capacity,
                                  t_ref_ns=self.t_ref_ns)
         T_v_b = _se3(np.stack([k.T_w_b for k in kfs]))
-        res = _init_jit(T_v_b, jax.tree.map(jnp.asarray, iv), self.noise, config=InitConfig(gravity=self.cfg.gravity))
+        # A rig with cross-camera edges is metric already: hold the scale at 1 (then a static
+        # start initialises from the accelerometer alone instead of waiting for motion).
+        known_scale = bool(self.stereo_pairs or self.cross_pairs)
+        res = _init_jit(T_v_b, jax.tree.map(jnp.asarray, iv), self.noise,
+                        config=InitConfig(gravity=self.cfg.gravity, known_scale=known_scale))
         status = InitStatus(int(res.status))
         s = float(res.scale)
         bias = np.asarray(res.bias, np.float64)

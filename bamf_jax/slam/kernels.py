@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 
 import jax
+import jax.numpy as jnp
 import jaxlie
 
 from bamf_jax.geometry import Rig, reproject
@@ -55,3 +56,40 @@ def imu_predict(pim: Preintegrated, T_w_bi: jaxlie.SE3, v_i, bias_i, gravity_w, 
     v_j = v_i + gravity_w * dt + R_i @ dv
     p_j = p_i + v_i * dt + 0.5 * gravity_w * dt * dt + R_i @ dp
     return jaxlie.SE3.from_rotation_and_translation(R_j, p_j / scale), v_j
+
+
+@jax.jit
+def imu_rotate(pim: Preintegrated, T_w_bi: jaxlie.SE3, bias_i) -> jaxlie.SO3:
+    """The gyroscope-only part of ``imu_predict``: R_w_bj = R_w_bi ΔR_ij(b_g)."""
+    dR, _, _ = bias_corrected(pim, bias_i)
+    return T_w_bi.rotation() @ dR
+
+
+@jax.jit
+def warp_disps(rig: Rig, T_w_src: jaxlie.SE3, T_w_dst: jaxlie.SE3, disps_src, mask_src):
+    """Forward-warp a keyframe's inverse-range maps into another keyframe -> (C, h, w).
+
+    Every source cell of every depth camera a (where ``mask_src`` (C, h, w) is set) is moved as
+    a homogeneous point ``[f, d]`` into each depth camera b of the destination keyframe and
+    splatted to the nearest cell; the largest inverse range per cell wins (the nearest surface,
+    a z-buffer). Cells nothing lands on are 0. Cross-camera splats let a side camera inherit
+    what the front camera saw a turn earlier. Used to initialise a new keyframe's depth maps
+    from the previous keyframe's instead of from a constant.
+    """
+    C, h, w = disps_src.shape
+    grid = rig.camera(0).pixel_grid()
+    out = [jnp.zeros(h * w + 1, disps_src.dtype) for _ in range(C)]
+    for a in range(C):
+        f, ok_a = rig.camera(a).unproject(grid)
+        d = disps_src[a]
+        ok_a = ok_a & mask_src[a] & jnp.isfinite(d) & (d > 0)
+        for b in range(C):
+            T = rig.extrinsic(b) @ T_w_dst.inverse() @ T_w_src @ rig.extrinsic(a).inverse()
+            P = jnp.einsum("ij,hwj->hwi", T.rotation().as_matrix(), f) + d[..., None] * T.translation()[None, None, :]
+            uv, ok_b = rig.camera(b).project(P)
+            u, v = jnp.round(uv[..., 0]).astype(jnp.int32), jnp.round(uv[..., 1]).astype(jnp.int32)
+            ok = ok_a & ok_b & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            idx = jnp.where(ok, v * w + u, h * w)  # the last entry collects the rejects
+            inv_range = d / jnp.maximum(jnp.linalg.norm(P, axis=-1), 1e-9)
+            out[b] = out[b].at[idx.reshape(-1)].max(jnp.where(ok, inv_range, 0.0).reshape(-1))
+    return jnp.stack([o[: h * w].reshape(h, w) for o in out])

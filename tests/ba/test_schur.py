@@ -122,3 +122,60 @@ def test_gradients_finite_in_degenerate_cases(case):
         cw = jnp.ones(st.disps.shape)
         grads = _grad_jit(rig, st, fac.replace(reproj=f), cw, f.target, f.weight, disps, jnp.zeros((3, 6)))
         assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)
+
+
+def _fixed_depth_problem():
+    """Keyframe 2's depth maps fixed and perturbed; poses 1 and 2 free."""
+    rig, st, fac = _problem(1, jnp.float32)  # seed 1: depth of keyframe 2 fixed
+    assert bool(st.disp_fixed[2])
+    st = st.replace(disps=st.disps.at[2].multiply(1.3))
+    return rig, st, fac
+
+
+def test_certain_fixed_depths_are_exact_and_unobserved_ones_drop_out():
+    """``Factors.disp_info`` limits: a huge information equals the exact fixed-depth step
+    (DROID); zero information equals the same problem without the edges leaving the fixed
+    depth maps; in between the step lies between the two."""
+    rig, st, fac = _fixed_depth_problem()
+    cfg = CFG
+    info = lambda v: jnp.full(st.disps.shape, v, jnp.float32)  # noqa: E731
+    exact, _ = _step(rig, st, fac, cfg)
+    certain, _ = _step(rig, st, fac.replace(disp_info=info(1e12)), cfg)
+    unknown, _ = _step(rig, st, fac.replace(disp_info=info(0.0)), cfg)
+    middle, _ = _step(rig, st, fac.replace(disp_info=info(1.0)), cfg)
+    r = fac.reproj
+    dropped, _ = _step(rig, st, fac.replace(reproj=r.replace(valid=r.valid & (r.ii != 2))), cfg)
+    d_exact, d_certain, d_unknown, d_drop, d_mid = (_delta(st, s) for s in (exact, certain, unknown, dropped, middle))
+    assert np.linalg.norm(d_drop - d_exact) > 1e-2 * np.linalg.norm(d_exact)  # the edges matter
+    np.testing.assert_allclose(d_certain, d_exact, rtol=1e-4, atol=1e-6 * np.abs(d_exact).max())
+    np.testing.assert_allclose(d_unknown, d_drop, rtol=1e-4, atol=1e-6 * np.abs(d_drop).max())
+    assert np.linalg.norm(d_mid - d_exact) > 1e-4 * np.linalg.norm(d_exact)
+    assert np.linalg.norm(d_mid - d_drop) > 1e-4 * np.linalg.norm(d_drop)
+
+
+def test_disp_information_is_the_depth_diagonal_of_the_dense_hessian():
+    """``BAStats.disp_information`` equals the inverse-depth diagonal of Jᵀ W J by autodiff."""
+    from bamf_jax.ba import solve
+
+    with jax.enable_x64(True):
+        rig, st, fac = _problem(0, jnp.float64)
+        cfg = BAConfig(iters=1, lm=1e-3, ep=1e-3, weight_scale=1.0)
+        _, stats = jax.jit(solve, static_argnames=("config",))(rig, st, fac, config=cfg)
+        t = linearize_edges(rig, st, fac.reproj, 1.0, None)
+
+        def resid(dd):
+            from bamf_jax.geometry import reproject
+
+            s = st.replace(disps=st.disps + dd)
+            uv = jax.vmap(lambda i, j, a, b: reproject(rig.camera(a), rig.camera(b), jax.tree.map(lambda x: x[i], s.T_w_b),
+                                                        jax.tree.map(lambda x: x[j], s.T_w_b), rig.extrinsic(a), rig.extrinsic(b),
+                                                        s.disps[i, a], rig.camera(0).pixel_grid())[0])(r.ii, r.jj, r.ca, r.cb)
+            return uv
+
+        r = fac.reproj
+        J = jax.jacfwd(resid)(jnp.zeros(st.disps.shape))  # (E, h, w, 2, N, C, h, w)
+        w = t.w.reshape(J.shape[:4])
+        n = int(np.prod(st.disps.shape))
+        Jm = J.reshape(-1, n)
+        H_diag = jnp.einsum("ka,k,ka->a", Jm, w.reshape(-1), Jm).reshape(st.disps.shape)
+        np.testing.assert_allclose(np.asarray(stats.disp_information), np.asarray(H_diag), rtol=1e-6, atol=1e-9 * float(H_diag.max()))
