@@ -232,12 +232,30 @@ def _catmull_rom(t: np.ndarray, p: np.ndarray, tq: float) -> np.ndarray:
     return h00 * p1 + h10 * h * m1 + h01 * p2 + h11 * h * m2
 
 
+def _imu_fill(Ta: jaxlie.SE3, Tb: jaxlie.SE3, d_af: np.ndarray, d_ab: np.ndarray, g: np.ndarray):
+    """Frame f between keyframes a and b from the IMU deltas a→f and a→b (``fill_trajectory``)."""
+    Ra, pa, pb = np.asarray(Ta.rotation().as_matrix()), np.asarray(Ta.translation()), np.asarray(Tb.translation())
+    dt_ab, dt_af = d_ab[7], d_af[7]
+    v_a = (pb - pa - 0.5 * g * dt_ab**2 - Ra @ d_ab[4:7]) / max(dt_ab, 1e-9)
+    p = pa + v_a * dt_af + 0.5 * g * dt_af**2 + Ra @ d_af[4:7]
+    R_pred_b = Ta.rotation() @ jaxlie.SO3(jnp.asarray(d_ab[:4]))
+    alpha = dt_af / max(dt_ab, 1e-9)
+    R = Ta.rotation() @ jaxlie.SO3(jnp.asarray(d_af[:4])) @ jaxlie.SO3.exp(alpha * (R_pred_b.inverse() @ Tb.rotation()).log())
+    return R, p
+
+
 def fill_trajectory(fe: Frontend) -> Trajectory:
     """Pose of every frame from the optimised keyframes (the role of DROID's trajectory filler, §e.7).
 
-    * A frame whose pose was predicted by IMU propagation keeps that prediction relative to its
-      reference keyframe, corrected by the fraction (in time) of the correction the next
-      keyframe received from the optimisation (position in the world, rotation on the right).
+    * Once the IMU is initialised (poses metric, gravity-aligned), a frame with preintegrated
+      IMU from its reference keyframe a is propagated from a's *final* pose with the velocity
+      that makes the same propagation reach the next keyframe b exactly,
+      v_a = (p_b − p_a − ½ g Δt_ab² − R_a Δp_ab) / Δt_ab, and the rotation R_a ΔR_af is
+      corrected by the fraction α = Δt_af / Δt_ab of b's rotation mismatch. This also fills
+      the frames before the initialisation (their IMU deltas were kept).
+    * A frame whose pose was predicted by IMU propagation without such a pair keeps that
+      prediction relative to its reference keyframe, corrected by the fraction (in time) of
+      the correction the next keyframe received from the optimisation.
     * Otherwise (VO, or before the IMU is initialised): positions on a cubic Hermite
       (Catmull-Rom) curve through the keyframe positions, rotations interpolated on SO(3).
     """
@@ -258,7 +276,10 @@ def fill_trajectory(fe: Frontend) -> Trajectory:
             Ta = jaxlie.SE3(jnp.asarray(kf_pose[fr.ref_key]))
             nxt = next_pred.get(fr.ref_key)
             alpha = 0.0 if nxt is None else (fr.ts_ns - kf_ts[fr.ref_key]) / max(nxt.ts_ns - kf_ts[fr.ref_key], 1)
-            if fr.imu_predicted:
+            if (fe.inertial and fr.imu_delta is not None and nxt is not None and nxt.imu_delta is not None
+                    and nxt.index in kf_pose):
+                R, p = _imu_fill(Ta, jaxlie.SE3(jnp.asarray(kf_pose[nxt.index])), fr.imu_delta, nxt.imu_delta, fe.gravity_w)
+            elif fr.imu_predicted:
                 pred = Ta @ jaxlie.SE3(jnp.asarray(fr.T_ref_frame))
                 R, p = pred.rotation(), np.asarray(pred.translation())
                 if nxt is not None and nxt.index in kf_pose:

@@ -87,6 +87,7 @@ class FrameRecord:
     T_ref_frame: np.ndarray  # (7,) wxyz_xyz
     is_keyframe: bool
     imu_predicted: bool = False  # T_ref_frame came from IMU propagation (else a motion model)
+    imu_delta: np.ndarray | None = None  # (8,) preintegrated [ΔR wxyz, Δp, Δt] from the reference keyframe
 
 
 class Timers:
@@ -119,6 +120,13 @@ def _se3(x) -> jaxlie.SE3:
 
 def _np_se3(T: jaxlie.SE3) -> np.ndarray:
     return np.asarray(T.wxyz_xyz, np.float64)
+
+
+def _imu_delta(pim) -> np.ndarray | None:
+    """What the trajectory filler needs of a preintegration: [ΔR wxyz, Δp, Δt] (8,), float64."""
+    if pim is None:
+        return None
+    return np.concatenate([np.asarray(pim.dR.wxyz, np.float64), np.asarray(pim.dp, np.float64), [float(pim.dt)]])
 
 
 def _interp_se3(Ta: np.ndarray, Tb: np.ndarray, alpha: float) -> np.ndarray:
@@ -218,8 +226,11 @@ class Frontend:
             flow = self._mean_flow(last, index, images)
         gap = (ts_ns - last.ts_ns) * 1e-9
         if flow < self.cfg.filter_thresh and gap < self.cfg.max_keyframe_gap_s and not force_keyframe:
-            T_ref_frame = self._predict_relative(last, ts_ns)
-            self.frames.append(FrameRecord(index, int(ts_ns), last.key, T_ref_frame, False, self.inertial))
+            pim = self._imu_between(last.ts_ns, ts_ns) if self.noise is not None else None
+            T, _ = self._predict(last, ts_ns, pim)
+            T_ref_frame = _np_se3(_se3(last.T_w_b).inverse() @ _se3(T))
+            self.frames.append(FrameRecord(index, int(ts_ns), last.key, T_ref_frame, False, self.inertial and pim is not None,
+                                           _imu_delta(pim)))
             return False
         self._insert_keyframe(index, ts_ns, images, first=False)
         return True
@@ -324,7 +335,7 @@ class Frontend:
         # The prediction relative to the previous keyframe: the trajectory filler corrects the
         # non-keyframes in between by how far the optimised pose moved away from it.
         self.frames.append(FrameRecord(index, int(ts_ns), last.key, _np_se3(_se3(last.T_w_b).inverse() @ _se3(T)), True,
-                                       self.inertial and pim is not None))
+                                       self.inertial and pim is not None, _imu_delta(pim)))
 
         with self.timers.time("tracking"):
             stats = self._optimize(track=True)
@@ -393,6 +404,10 @@ class Frontend:
                 fr.ref_key, fr.T_ref_frame, fr.is_keyframe = a.key, _np_se3(T_a_m), False
             elif fr.ref_key == m.key:
                 fr.ref_key, fr.T_ref_frame = a.key, _np_se3(T_a_m @ _se3(fr.T_ref_frame))
+            else:
+                continue
+            if fr.imu_delta is not None:  # the IMU delta now starts at a
+                fr.imu_delta = _imu_delta(self._imu_between(a.ts_ns, fr.ts_ns))
         b.pim = self._imu_between(a.ts_ns, b.ts_ns) if b.pim is not None else None
         self.provider.forget({m.key})
         self.free_slots.append(m.slot)
