@@ -7,8 +7,9 @@ consistency is a usable confidence. Here, for each edge:
 1. optional warm start (``warm_start=True``): the target image is warped by the current
    reprojection first, so DIS only measures the residual motion. Off by default: a poor
    motion prediction then locks DIS onto wrong matches that pass the consistency check
-   (measured on the room1 sequence), while the motion filter keeps keyframe baselines within
-   DIS's range anyway;
+   (measured on the room1 sequence, VO), while the motion filter keeps keyframe baselines
+   within DIS's range anyway. The SLAM driver turns it on in VIO, where the gyroscope
+   predicts the rotation (``slam.driver.make_provider``);
 2. forward and backward DIS flow between the source image and the (warped) target image;
 3. sampling of both at the 1/8 feature-grid centres; target = warm start + forward flow;
 4. confidence = exp(-(fb/σ_fb)²) · exp(-(e_photo/σ_photo)²), zero outside either lens's
