@@ -1,4 +1,4 @@
-"""Frontend kernels against closed-form geometry (ray-plane intersections on the real TUM-VI rig)."""
+"""Frontend kernels and the trajectory filler against closed-form geometry and kinematics."""
 
 from __future__ import annotations
 
@@ -66,3 +66,31 @@ def test_masked_cells_are_not_warped():
     mask[0] = src[0] > 0
     got = np.asarray(kernels.warp_disps(rig, T, T, jnp.asarray(src), jnp.asarray(mask)))
     np.testing.assert_allclose(got[0][mask[0]], src[0][mask[0]], rtol=1e-4)
+
+
+def test_imu_filler_is_exact_for_constant_acceleration_and_turn_rate():
+    """``driver._imu_fill`` against closed-form kinematics: constant world acceleration and
+    constant body turn rate; the IMU deltas are then Δp = R_aᵀ ½ (a − g) t², ΔR = Exp(ω t)."""
+    from bamf_jax.slam.driver import _imu_fill
+
+    g = np.array([0.0, 0.0, -9.81])
+    a_w, v_a, w_b = np.array([0.7, -0.2, 0.3]), np.array([0.5, 1.0, -0.1]), np.array([0.1, -0.4, 0.9])
+    R_a = jaxlie.SO3.exp(jnp.array([0.2, -0.1, 0.5]))
+    p_a = np.array([1.0, 2.0, 0.5])
+
+    def state(t):
+        R = R_a @ jaxlie.SO3.exp(jnp.asarray(w_b * t))
+        p = p_a + v_a * t + 0.5 * a_w * t * t
+        return R, p
+
+    def delta(t):
+        dp = np.asarray(R_a.inverse().as_matrix()) @ (0.5 * (a_w - g) * t * t)
+        return np.concatenate([np.asarray(jaxlie.SO3.exp(jnp.asarray(w_b * t)).wxyz, np.float64), dp, [t]])
+
+    T = lambda t: jaxlie.SE3.from_rotation_and_translation(*(lambda R, p: (R, jnp.asarray(p)))(*state(t)))  # noqa: E731
+    t_ab = 0.8
+    for t_af in (0.1, 0.35, 0.7):
+        R, p = _imu_fill(T(0.0), T(t_ab), delta(t_af), delta(t_ab), g)
+        R_true, p_true = state(t_af)
+        np.testing.assert_allclose(p, p_true, atol=1e-5)
+        assert float(jnp.linalg.norm((R_true.inverse() @ R).log())) < 1e-5
