@@ -94,8 +94,12 @@ class SlamConfig:
     buffer: int = 32
     """Ring-buffer capacity for keyframe data (images/feature maps, depth maps): memory stays
     flat however long the sequence."""
-    edge_capacity: int = 48
-    """Max reprojection edges in one BA problem (DROID max_factors 48)."""
+    edge_capacity: int | None = None
+    """Max reprojection edges in one BA problem (static; ``max_edges`` resolves None). None:
+    DROID's max_factors 48 with one depth map per keyframe, 96 with two or more: a window of
+    8 + 2 keyframes then has 60–110 candidate edges, and 48 dropped distance-1 edges. Measured
+    (256 px, DIS, VIO): TUM-VI room1 60 s 0.066% → 0.031% of the path, Hilti exp06 4-camera
+    40 s 2.48 → 1.91 cm, for 12–30% more wall time."""
 
     # --- presets -----------------------------------------------------------------------------
     @classmethod
@@ -132,6 +136,13 @@ class SlamConfig:
                     stereo_pairs=((0, 1),), keyframe_thresh=3.0)
         return cls(**{**base, **kw})
 
+    @property
+    def max_edges(self) -> int:
+        """The edge capacity in effect (``edge_capacity``, or its default for the depth maps)."""
+        if self.edge_capacity is not None:
+            return self.edge_capacity
+        return 48 if len(self.depth_cameras) == 1 else 96
+
     @classmethod
     def preset(cls, name: str, **kw) -> "SlamConfig":
         presets = {"tumvi": cls.tumvi, "euroc": cls.euroc, "newer_college": cls.newer_college, "hilti2022": cls.hilti2022}
@@ -150,6 +161,8 @@ class SlamConfig:
         for a, b in self.stereo_pairs + self.cross_pairs:
             if a not in self.depth_cameras:
                 raise ValueError(f"SlamConfig: pair ({a}, {b}) starts at camera {a}, which has no depth map ({self.depth_cameras=})")
+        if self.edge_capacity is not None and self.edge_capacity < 1:
+            raise ValueError(f"SlamConfig.edge_capacity={self.edge_capacity} must be >= 1 (or None for the default)")
         if self.window < 2 or self.radius < 1:
             raise ValueError(f"SlamConfig: window={self.window} must be >= 2 and radius={self.radius} >= 1")
         if not 2 <= self.imu_init_keyframes <= self.window + self.fixed_priors:

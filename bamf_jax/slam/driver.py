@@ -141,7 +141,7 @@ def make_provider(name: str, seq: Sequence, prep: Prepared, weights: str | None 
 
         if weights is None:
             raise ValueError("--flow rft needs --weights (a file written by `bamf convert droid.pth OUT`)")
-        return RftFlow(weights, prep.rig, stride=cfg.stride, **{"edge_capacity": cfg.edge_capacity, **kw})
+        return RftFlow(weights, prep.rig, stride=cfg.stride, **{"edge_capacity": cfg.max_edges, **kw})
     raise ValueError(f"unknown flow provider {name!r}: choose classical, oracle or rft")
 
 

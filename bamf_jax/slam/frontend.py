@@ -160,7 +160,7 @@ class Frontend:
         self.map_sink = map_sink
         self.h, self.w = self.rig_grid.height, self.rig_grid.width
         self.N = cfg.window + cfg.fixed_priors  # BA keyframe capacity (static)
-        self.E = cfg.edge_capacity
+        self.E = cfg.max_edges
         self.inertial = False  # becomes True after a successful IMU initialisation
         self.scale = 1.0
         self.gravity_w = np.array([0.0, 0.0, -cfg.gravity])
@@ -441,7 +441,9 @@ class Frontend:
         """(i, j, ca, cb) in window positions, both directions; only edges touching a free variable.
 
         Order is priority (the capacity cuts the tail): stereo edges of keyframes with free
-        depth, then temporal edges by increasing keyframe distance."""
+        depth, then temporal edges by increasing keyframe distance, oldest pairs first. (Newest
+        first, so that the capacity drops the pairs next to the fixed priors, measured worse:
+        Hilti 4-camera 40 s 2.5 → 4.0 cm; the window loses its anchor to the priors.)"""
         edges = []
         new = n - 1
         for i in range(n):

@@ -87,11 +87,20 @@ def test_config_is_frozen():
         (dict(window=1), r"window=1"),
         (dict(radius=0), r"radius=0"),
         (dict(window=8, fixed_priors=2, buffer=11), r"buffer=11.*>= 12"),
+        (dict(edge_capacity=0), r"edge_capacity=0"),
     ],
 )
 def test_bad_values_raise_naming_the_field(kw, match):
     with pytest.raises(ValueError, match=match):
         SlamConfig(**kw)
+
+
+def test_edge_capacity_default_follows_the_depth_maps():
+    """DROID's 48 edges for one depth map per keyframe, 96 for stereo and multi-camera rigs."""
+    assert SlamConfig().max_edges == 48
+    assert SlamConfig.tumvi().max_edges == 96 and SlamConfig.hilti2022().max_edges == 96
+    assert SlamConfig.hilti2022(depth_cameras=(0,)).max_edges == 48
+    assert SlamConfig.tumvi(edge_capacity=24).max_edges == 24
 
 
 def test_smallest_valid_buffer_is_accepted():
