@@ -5,10 +5,11 @@ Cases (``--case``, several allowed; each prints one JSON line and appends it to 
 * ``tumvi_classical`` / ``tumvi_oracle``: synthetic stereo sequence, the real TUM-VI rig,
   driven by the real TUM-VI room1 mocap trajectory; VIO with DIS flow, or with ground-truth
   correspondences with 0.5 px noise and 10% outliers. ATE (SE3) as % of the path length.
-* ``hilti_multi`` / ``hilti_stereo`` / ``hilti_blocked``: the real Hilti 2022 Alphasense rig
-  (4 of 5 cameras), driven by a real dense Hilti 2022 ground-truth trajectory; multi-camera
-  (front pair + side views) vs the front stereo pair only, and multi-camera with the front pair
-  blocked for 5 s.
+* ``hilti_multi`` / ``hilti_stereo`` / ``hilti_blocked`` / ``hilti_oracle``: the real Hilti
+  2022 Alphasense rig (4 of 5 cameras), driven by a real Hilti 2022 ground-truth trajectory
+  (exp06, 10 Hz poses, C2 spline); multi-camera (front pair + side views) vs the front stereo
+  pair only, multi-camera with the front pair blocked for 5 s (``--block-start``), and
+  multi-camera with the oracle's correspondences (0.5 px noise, 10% outliers).
 * ``memory_30`` / ``memory_120``: peak memory of a 30 s and a 120 s run (frames rendered lazily,
   so the input does not sit in memory; the ring buffer must keep the system flat).
 * ``euroc_static``: the real EuRoC sample (static rig, pinhole after undistortion): the
@@ -82,14 +83,17 @@ def _hilti(args, variant):
     sim = SimConfig(rig="hilti2022_4cam", size=(W, H), trajectory=str(HILTI_GT), duration_s=args.duration,
                     seed=args.seed, blockage=block)
     syn = synthesize(sim)
+    flow = "oracle" if variant == "oracle" else "classical"
+    kw = {"noise_px": 0.5, "outlier_rate": 0.1} if flow == "oracle" else {}
+    huber = 0.5 if flow == "oracle" else 1.0
     if variant == "stereo":
         cfg = SlamConfig.hilti2022(image_size=(W, H), cameras=(0, 1), depth_cameras=(0,), stereo_pairs=((0, 1),))
     else:
         # The simulator's 4-camera rig is already cam0, cam1, cam3, cam4 (upward camera dropped).
-        cfg = SlamConfig.hilti2022(image_size=(W, H), cameras=None)
-    res = run(syn.to_sequence(), cfg, flow="classical", progress=args.progress)
+        cfg = SlamConfig.hilti2022(image_size=(W, H), cameras=None, huber_px=huber)
+    res = run(syn.to_sequence(), cfg, flow=flow, progress=args.progress, provider_kw=kw)
     return _evaluate(f"hilti_{variant}", res, syn.frame_ground_truth, {"size": [W, H], "duration_s": args.duration,
-                                                                       "blockage": block})
+                                                                       "blockage": block, "provider_kw": kw})
 
 
 def _memory(args, duration):
@@ -127,6 +131,7 @@ CASES = {
     "hilti_multi": lambda a: _hilti(a, "multi"),
     "hilti_stereo": lambda a: _hilti(a, "stereo"),
     "hilti_blocked": lambda a: _hilti(a, "blocked"),
+    "hilti_oracle": lambda a: _hilti(a, "oracle"),
     "memory_30": lambda a: _memory(a, 30.0),
     "memory_120": lambda a: _memory(a, 120.0),
     "euroc_static": _euroc,

@@ -10,7 +10,9 @@ outliers (the robust kernel has to).
 
 The ground-truth range at a grid centre is bilinear in *inverse* range, and cells whose four
 neighbouring range samples disagree by more than ``edge_tolerance`` (depth discontinuities,
-where no single surface point is meant) get weight 0.
+where no single surface point is meant) get weight 0, as do points hidden in the target view
+behind a nearer surface (no true correspondence exists there; a flow method's consistency
+check rejects them too).
 """
 
 from __future__ import annotations
@@ -29,7 +31,12 @@ from bamf_jax.geometry import Rig, reproject
 
 @jax.jit
 def _reproject_edge(rig: Rig, a, b, T_w_bi, T_w_bj, disps, uv):
-    return reproject(rig.camera(a), rig.camera(b), T_w_bi, T_w_bj, rig.extrinsic(a), rig.extrinsic(b), disps, uv)
+    """(uv in camera b, valid, inverse range of the point as seen from camera b)."""
+    uv_j, valid = reproject(rig.camera(a), rig.camera(b), T_w_bi, T_w_bj, rig.extrinsic(a), rig.extrinsic(b), disps, uv)
+    f, _ = rig.camera(a).unproject(uv)
+    T = rig.extrinsic(b) @ T_w_bj.inverse() @ T_w_bi @ rig.extrinsic(a).inverse()
+    P = jnp.einsum("ij,hwj->hwi", T.rotation().as_matrix(), f) + disps[..., None] * T.translation()[None, None, :]
+    return uv_j, valid, disps / jnp.maximum(jnp.linalg.norm(P, axis=-1), 1e-12)
 
 
 class OracleFlow:
@@ -73,11 +80,10 @@ class OracleFlow:
         """Ground-truth inverse ranges (h, w) at the grid centres of ``cam``, and their validity."""
         key = (frame_index, cam)
         if key not in self._disp_cache:
-            rng_map = np.asarray(self._ranges(frame_index)[cam], np.float32)
-            H0, W0 = rng_map.shape
+            inv = self._native(frame_index, cam)
+            H0, W0 = inv.shape
             s = np.array([W0 / self.rig.width, H0 / self.rig.height], np.float32)
             uv0 = (self._grid + 0.5) * s - 0.5  # grid centres in native-resolution pixels
-            inv = np.where(rng_map > 0, 1.0 / np.maximum(rng_map, 1e-9), 0.0).astype(np.float32)
             d = sample(inv, uv0)
             # The four neighbours of each bilinear sample must agree (no discontinuity).
             lo = np.floor(uv0)
@@ -87,13 +93,33 @@ class OracleFlow:
             self._disp_cache[key] = (d, ok)
         return self._disp_cache[key]
 
+    def _native(self, frame_index: int, cam: int) -> np.ndarray:
+        rng_map = np.asarray(self._ranges(frame_index)[cam], np.float32)
+        return np.where(rng_map > 0, 1.0 / np.maximum(rng_map, 1e-9), 0.0).astype(np.float32)
+
     def _exact(self, fi: int, fj: int, a: int, b: int):
         d, ok = self.true_disps(fi, a)
-        uv, valid = _reproject_edge(
+        uv, valid, inv_b = _reproject_edge(
             self.rig, a, b, jaxlie.SE3(jnp.asarray(self._T_w_b(fi), jnp.float32)),
             jaxlie.SE3(jnp.asarray(self._T_w_b(fj), jnp.float32)), jnp.asarray(d), jnp.asarray(self._grid),
         )
-        return np.array(uv), np.asarray(valid) & ok
+        uv, ok = np.array(uv), np.asarray(valid) & ok
+        if fi != fj or a != b:
+            ok &= self._visible(fj, b, uv, np.asarray(inv_b))
+        return uv, ok
+
+    def _visible(self, fj: int, b: int, uv: np.ndarray, inv_b: np.ndarray) -> np.ndarray:
+        """Not occluded in the target: no nearer surface at the target pixel. The target's range
+        map is read at the four native pixels around the projection; the point is hidden when
+        even the farthest of them is nearer than it by more than ``edge_tolerance``."""
+        inv = self._native(fj, b)
+        H0, W0 = inv.shape
+        s = np.array([W0 / self.rig.width, H0 / self.rig.height], np.float32)
+        q = (np.where(np.isfinite(uv), uv, -1e6) + 0.5) * s - 0.5
+        lo = np.floor(q)
+        nb = np.stack([sample(inv, lo + np.array(o, np.float32), nearest=True) for o in ((0, 0), (1, 0), (0, 1), (1, 1))], -1)
+        farthest = np.where(nb > 0, nb, 0.0).min(-1)
+        return ~(farthest > inv_b * (1.0 + self.edge_tolerance))
 
     def mean_flow(self, src, dst) -> float:
         """Motion filter: exact mean flow of camera 0 (feature-grid pixels)."""

@@ -164,3 +164,21 @@ def test_key_is_the_keyframe_id_not_the_frame(flow_scene):
     np.testing.assert_array_equal(c.target, ref.target)
     o.forget({100})
     assert not o._cache
+
+
+def test_points_hidden_behind_a_nearer_surface_get_zero_weight(flow_scene):
+    """Camera 0 sees a 5 m sphere around itself; camera 1's range map shows the same sphere on
+    its right half and a 1 m surface on its left half. Cross-camera targets that land on the
+    left half are hidden (no true correspondence): weight 0; on the right half: weight 1."""
+    H = W = flow_scene.syn.ranges.shape[-1]
+    maps = np.full((2, H, W), 5.0, np.float32)
+    maps[1, :, : W // 2] = 1.0
+    o = OracleFlow(flow_scene.rig.feature_grid(STRIDE), lambda k: flow_scene.gt[k], lambda k: maps, stride=STRIDE)
+    c = o.correspond(_batch(flow_scene, [(0, 0, 0, 1)]))
+    w = c.weight[0, ..., 0]
+    u, v = np.moveaxis((c.target[0] + 0.5) * STRIDE - 0.5, -1, 0)  # target pixel, native resolution
+    inside = np.isfinite(u) & (u >= 1) & (u <= W - 2) & (v >= 1) & (v <= H - 2)
+    left, right = inside & (u < W // 2 - 2), inside & (u > W // 2 + 2)
+    assert left.sum() > 10 and right.sum() > 10
+    assert np.all(w[left] == 0)
+    assert np.mean(w[right] == 1) > 0.95
