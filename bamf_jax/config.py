@@ -72,7 +72,10 @@ class SlamConfig:
     0.1–0.2 px (shared/research/classical_flow.md); on room1 (20 s, VIO) 0.5 px gave a keyframe
     ATE of 3.6 cm and 0.2 px 2.2 cm."""
     huber_px: float | None = 1.0
-    """Huber threshold on reprojection residuals (feature-grid pixels); None: least squares."""
+    """Robust-kernel scale on reprojection residuals (feature-grid pixels); None: least squares."""
+    robust: str = "huber"
+    """Robust kernel: "huber", or "cauchy" (redescending) for correspondences with outliers
+    that carry no confidence (``BAConfig.robust``)."""
     min_confident: float = 0.15
     """Tracking fails when fewer than this fraction of a new keyframe's residuals are confident."""
 
@@ -161,6 +164,8 @@ class SlamConfig:
         for a, b in self.stereo_pairs + self.cross_pairs:
             if a not in self.depth_cameras:
                 raise ValueError(f"SlamConfig: pair ({a}, {b}) starts at camera {a}, which has no depth map ({self.depth_cameras=})")
+        if self.robust not in ("huber", "cauchy"):
+            raise ValueError(f"SlamConfig.robust={self.robust!r} must be 'huber' or 'cauchy'")
         if self.edge_capacity is not None and self.edge_capacity < 1:
             raise ValueError(f"SlamConfig.edge_capacity={self.edge_capacity} must be >= 1 (or None for the default)")
         if self.window < 2 or self.radius < 1:

@@ -58,6 +58,14 @@ def _evaluate(name, res, gt, extra=None) -> dict:
     return out
 
 
+def _robust(flow: str) -> dict:
+    """The oracle's outliers carry full confidence (uniform, 10%): a redescending kernel at
+    2 px (0.25 grid px; inlier noise 0.5 px keeps 94% of its weight). Measured on Hilti
+    4-camera 20 s: Huber 0.5 → 0.43% (outliers only), Cauchy 0.5 → 0.20%, Cauchy 0.25 →
+    0.064%. DIS brings its own confidences: the default Huber 1.0."""
+    return {"robust": "cauchy", "huber_px": 0.25} if flow == "oracle" else {}
+
+
 def _tumvi(args, flow):
     from bamf_jax.config import SlamConfig
     from bamf_jax.sim import SimConfig, synthesize
@@ -67,7 +75,7 @@ def _tumvi(args, flow):
                     duration_s=args.duration, seed=args.seed)
     syn = synthesize(sim)
     kw = {"noise_px": 0.5, "outlier_rate": 0.1} if flow == "oracle" else {}
-    cfg = SlamConfig.tumvi(image_size=(args.size, args.size), mode="vio", huber_px=0.5 if flow == "oracle" else 1.0)
+    cfg = SlamConfig.tumvi(image_size=(args.size, args.size), mode="vio", **_robust(flow))
     res = run(syn.to_sequence(), cfg, flow=flow, progress=args.progress, provider_kw=kw)
     return _evaluate(f"tumvi_{flow}", res, syn.frame_ground_truth, {"size": args.size, "duration_s": args.duration,
                                                                      "provider_kw": kw})
@@ -85,12 +93,11 @@ def _hilti(args, variant):
     syn = synthesize(sim)
     flow = "oracle" if variant == "oracle" else "classical"
     kw = {"noise_px": 0.5, "outlier_rate": 0.1} if flow == "oracle" else {}
-    huber = 0.5 if flow == "oracle" else 1.0
     if variant == "stereo":
         cfg = SlamConfig.hilti2022(image_size=(W, H), cameras=(0, 1), depth_cameras=(0,), stereo_pairs=((0, 1),))
     else:
         # The simulator's 4-camera rig is already cam0, cam1, cam3, cam4 (upward camera dropped).
-        cfg = SlamConfig.hilti2022(image_size=(W, H), cameras=None, huber_px=huber)
+        cfg = SlamConfig.hilti2022(image_size=(W, H), cameras=None, **_robust(flow))
     res = run(syn.to_sequence(), cfg, flow=flow, progress=args.progress, provider_kw=kw)
     return _evaluate(f"hilti_{variant}", res, syn.frame_ground_truth, {"size": [W, H], "duration_s": args.duration,
                                                                        "blockage": block, "provider_kw": kw})

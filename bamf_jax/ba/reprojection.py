@@ -1,8 +1,8 @@
 """Per-edge dense reprojection residuals, Jacobians and weights (BAMF-SLAM eq. 1–2; DROID ``geom/ba.py`` L39–43).
 
 Residual per pixel and edge ``r = target − π_b(T_cb_ca · [f_a, d])`` (2,), weighted by
-``w = weight_scale · weight · valid · ω`` per component, where ``ω`` is the optional Huber IRLS
-weight on the pixel error norm. Jacobians are those of the *prediction* ``π(·)``, so the
+``w = weight_scale · weight · valid · ω`` per component, where ``ω`` is the optional robust
+IRLS weight on the pixel error norm s (Huber: min(1, δ/s); Cauchy: 1/(1 + (s/δ)²)). Jacobians are those of the *prediction* ``π(·)``, so the
 Gauss-Newton step solves ``(Jᵀ W J) Δ = Jᵀ W r`` and is added (DROID's sign convention).
 Only per-edge (h·w) blocks are ever formed.
 """
@@ -68,7 +68,7 @@ def _edge_inputs(rig: Rig, state: BAState, edges: ReprojFactors):
     )
 
 
-def _weights(edges: ReprojFactors, r, ok, weight_scale, huber_delta):
+def _weights(edges: ReprojFactors, r, ok, weight_scale, huber_delta, robust: str = "huber"):
     """Per-component weights and the sanitised residual; zero wherever anything is invalid."""
     ok = ok & edges.valid[:, None, None] & jnp.all(jnp.isfinite(edges.target), -1)
     ok = ok & jnp.all(jnp.isfinite(r), -1)
@@ -79,7 +79,10 @@ def _weights(edges: ReprojFactors, r, ok, weight_scale, huber_delta):
         s2 = jnp.sum(r * r, -1)
         big = s2 > huber_delta**2
         s = jnp.sqrt(jnp.where(big, s2, 1.0))
-        w = w * jnp.where(big, huber_delta / s, 1.0)[..., None]
+        if robust == "cauchy":  # ψ(s)/s = 1 / (1 + (s/δ)²): redescending, outliers lose their pull
+            w = w / (1.0 + s2 / huber_delta**2)[..., None]
+        else:
+            w = w * jnp.where(big, huber_delta / s, 1.0)[..., None]
     return r, w, ok
 
 
@@ -95,7 +98,8 @@ def _fixed_depth_scale(state: BAState, edges: ReprojFactors, wt, Jz, disp_info):
 
 
 def linearize_edges(
-    rig: Rig, state: BAState, edges: ReprojFactors, weight_scale: float, huber_delta: float | None, disp_info=None
+    rig: Rig, state: BAState, edges: ReprojFactors, weight_scale: float, huber_delta: float | None, disp_info=None,
+    robust: str = "huber",
 ) -> EdgeTerms:
     """Residuals, Jacobians and weights of every edge at ``state`` (per-edge h×w blocks).
 
@@ -106,7 +110,7 @@ def linearize_edges(
     uv_i = rig.camera(0).pixel_grid()  # (h, w, 2) depth-map pixel centres
     inputs = _edge_inputs(rig, state, edges)
     uv_j, ok, Ji, Jj, Jz = jax.vmap(reproject_jacobians, in_axes=(0, 0, 0, 0, 0, 0, 0, None))(*inputs, uv_i)
-    r, wt, ok = _weights(edges, edges.target - uv_j, ok, weight_scale, huber_delta)
+    r, wt, ok = _weights(edges, edges.target - uv_j, ok, weight_scale, huber_delta, robust)
     if disp_info is not None:
         wt = wt * _fixed_depth_scale(state, edges, wt, jnp.where(ok[..., None], Jz, 0.0), disp_info)
     m = ok[..., None]
@@ -130,15 +134,16 @@ def linearize_edges(
 
 
 def edge_cost(
-    rig: Rig, state: BAState, edges: ReprojFactors, weight_scale: float, huber_delta: float | None, disp_info=None
+    rig: Rig, state: BAState, edges: ReprojFactors, weight_scale: float, huber_delta: float | None, disp_info=None,
+    robust: str = "huber",
 ) -> jax.Array:
     """½ Σ w r² over all edges at ``state`` (IRLS weights evaluated at ``state``), no Jacobians
     (except for the depth-uncertainty weights when ``disp_info`` is given)."""
     if disp_info is not None:
-        return terms_cost(linearize_edges(rig, state, edges, weight_scale, huber_delta, disp_info))
+        return terms_cost(linearize_edges(rig, state, edges, weight_scale, huber_delta, disp_info, robust))
     uv_i = rig.camera(0).pixel_grid()
     uv_j, ok = jax.vmap(reproject, in_axes=(0, 0, 0, 0, 0, 0, 0, None))(*_edge_inputs(rig, state, edges), uv_i)
-    r, w, _ = _weights(edges, edges.target - uv_j, ok, weight_scale, huber_delta)
+    r, w, _ = _weights(edges, edges.target - uv_j, ok, weight_scale, huber_delta, robust)
     return 0.5 * jnp.sum(w * r * r)
 
 

@@ -47,7 +47,12 @@ class BAConfig:
     disp_min: float = 1e-3
     """Inverse depths are clamped at this after each step (DROID ``depth_video.py`` L225)."""
     huber_delta: float | None = None
-    """Huber threshold in pixels for IRLS weights on reprojection residuals; None: least squares."""
+    """Scale δ (pixels) of the robust kernel of the reprojection residuals (the Huber threshold,
+    or the Cauchy scale); None: least squares."""
+    robust: str = "huber"
+    """Robust kernel with ``huber_delta``: "huber" (convex; DROID-style confidences already
+    down-weight outliers) or "cauchy" (redescending; for correspondences with outliers and no
+    confidences, such as the oracle's uniform outliers)."""
     pair_capacity: int | None = None
     """Max (edge, edge) pairs sharing a depth map in the Schur complement; None: all E² (exact)."""
 
@@ -56,6 +61,8 @@ class BAConfig:
             raise ValueError(f"BAConfig.iters={self.iters!r} must be a positive int")
         if self.lm < 0 or self.ep < 0:
             raise ValueError(f"BAConfig: damping lm={self.lm}, ep={self.ep} must be >= 0")
+        if self.robust not in ("huber", "cauchy"):
+            raise ValueError(f"BAConfig.robust={self.robust!r} must be 'huber' or 'cauchy'")
         if self.pair_capacity is not None and self.pair_capacity < 1:
             raise ValueError(f"BAConfig.pair_capacity={self.pair_capacity!r} must be None or >= 1")
 
@@ -138,7 +145,7 @@ def _linearize(rig, state, factors, cfg):
     nb = block_size(cfg.inertial)
     blocks, cost, t = [], jnp.zeros((), state.v.dtype), None
     if factors.reproj is not None:
-        t = linearize_edges(rig, state, factors.reproj, cfg.weight_scale, cfg.huber_delta, factors.disp_info)
+        t = linearize_edges(rig, state, factors.reproj, cfg.weight_scale, cfg.huber_delta, factors.disp_info, cfg.robust)
         blocks.append(schur.edge_pose_blocks(t, nb))
         cost = cost + terms_cost(t)
     for fac, lin in (
@@ -157,7 +164,7 @@ def total_cost(rig: Rig, state: BAState, factors: Factors, config: "BAConfig") -
     """½ Σ of all whitened squared residuals at ``state`` (no Jacobians)."""
     cost = jnp.zeros((), state.v.dtype)
     if factors.reproj is not None:
-        cost = cost + edge_cost(rig, state, factors.reproj, config.weight_scale, config.huber_delta, factors.disp_info)
+        cost = cost + edge_cost(rig, state, factors.reproj, config.weight_scale, config.huber_delta, factors.disp_info, config.robust)
     if factors.relpose is not None:
         cost = cost + rp.relpose_cost(state, factors.relpose)
     if factors.priors is not None:

@@ -190,9 +190,9 @@ class Frontend:
         self._pending_relpose: dict[int, RelativePoseFactor] = {}
         self._ba = {
             False: BAConfig(iters=cfg.local_iters, inertial=False, weight_scale=(cfg.stride / cfg.pixel_sigma) ** 2,
-                            huber_delta=cfg.huber_px),
+                            huber_delta=cfg.huber_px, robust=cfg.robust),
             True: BAConfig(iters=cfg.local_iters, inertial=True, weight_scale=(cfg.stride / cfg.pixel_sigma) ** 2,
-                           huber_delta=cfg.huber_px),
+                           huber_delta=cfg.huber_px, robust=cfg.robust),
         }
 
     # ------------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Huber IRLS weights on reprojection residuals: values, and finite gradients at r = 0."""
+"""Huber and Cauchy IRLS weights on reprojection residuals: values, and finite gradients at r = 0."""
 
 from __future__ import annotations
 
@@ -26,6 +26,19 @@ def test_huber_irls_weights():
     np.testing.assert_allclose(np.asarray(w_ls), 1.0)
 
 
+def test_cauchy_irls_weights_redescend():
+    """ψ(s)/s = 1/(1 + (s/δ)²) (Cauchy ρ = δ²/2 log(1 + (s/δ)²)): outliers fade, unlike Huber."""
+    r = jnp.asarray(np.outer([0.0, 0.5, 1.0, 4.0], [0.6, 0.8]).reshape(1, 4, 1, 2), jnp.float32)
+    f = _edges(jnp.zeros_like(r), jnp.full(r.shape, 2.0))
+    ok = jnp.ones(r.shape[:-1], bool)
+    _, w, _ = _weights(f, r, ok, 1.0, 1.0, "cauchy")
+    np.testing.assert_allclose(np.asarray(w[0, :, 0, 0]), [2.0, 1.6, 1.0, 2.0 / 17.0], rtol=1e-6)
+    # IRLS weight = ρ'(s)/s of the Cauchy loss, by autodiff
+    rho = lambda s: 0.5 * jnp.log1p(s * s)  # noqa: E731 (δ = 1)
+    for s_ in (0.5, 1.0, 4.0):
+        np.testing.assert_allclose(float(jax.grad(rho)(s_) / s_), 1.0 / (1.0 + s_ * s_), rtol=1e-6)
+
+
 def test_huber_gradient_finite_at_zero_residual():
     f = _edges(jnp.zeros((1, 1, 1, 2)), jnp.ones((1, 1, 1, 2)))
     ok = jnp.ones((1, 1, 1), bool)
@@ -47,3 +60,5 @@ def test_config_validation():
         BAConfig(iters=0)
     with pytest.raises(ValueError, match="pair_capacity"):
         BAConfig(pair_capacity=0)
+    with pytest.raises(ValueError, match="robust='tukey'"):
+        BAConfig(robust="tukey")

@@ -88,6 +88,7 @@ def test_config_is_frozen():
         (dict(radius=0), r"radius=0"),
         (dict(window=8, fixed_priors=2, buffer=11), r"buffer=11.*>= 12"),
         (dict(edge_capacity=0), r"edge_capacity=0"),
+        (dict(robust="l1"), r"robust='l1'"),
     ],
 )
 def test_bad_values_raise_naming_the_field(kw, match):
