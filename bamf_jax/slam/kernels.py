@@ -35,8 +35,12 @@ def reproject_edges(rig: Rig, T_w_b: jaxlie.SE3, disps, ii, jj, ca, cb):
 
 
 @functools.partial(jax.jit, static_argnames=("rule",))
-def preintegrate_intervals(ts, gyro, accel, mask, t0, t1, bias_hat, noise: ImuNoise, rule: str = "left") -> Preintegrated:
-    """``preintegrate`` vmapped over K intervals (arrays with a leading K axis)."""
+def preintegrate_intervals(ts, gyro, accel, mask, t0, t1, bias_hat, noise: ImuNoise, rule: str = "midpoint") -> Preintegrated:
+    """``preintegrate`` vmapped over K intervals (arrays with a leading K axis).
+
+    Midpoint rule (as ORB-SLAM3 and our IMU initialisation): with the left rule (GTSAM's) the
+    IMU factors disagreed with exact motion at Hilti exp06's turn rates (up to 264°/s, 1.3° per
+    200 Hz sample); noise-free oracle VIO, 4 cameras, 20 s: 7.3 mm → 3.1 mm ATE."""
     return jax.vmap(lambda a, b, c, d, e, f, g: preintegrate(a, b, c, d, e, f, g, noise, rule=rule))(
         ts, gyro, accel, mask, t0, t1, bias_hat
     )
