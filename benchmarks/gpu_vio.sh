@@ -21,6 +21,7 @@ PY
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader || true
 log=benchmarks/vio_results_gpu.jsonl
 python benchmarks/bench_vio.py --case tumvi_classical --case tumvi_oracle --size 440 --duration 60 --log "$log"
-python benchmarks/bench_vio.py --case hilti_multi --case hilti_stereo --case hilti_blocked --size 512 --duration 60 --log "$log"
+python benchmarks/bench_vio.py --case hilti_multi --case hilti_stereo --case hilti_blocked --case hilti_oracle --size 512 --duration 60 --log "$log"
+python benchmarks/bench_vio.py --case hilti_blocked --block-start 28 --size 512 --duration 60 --log "$log"
 python benchmarks/bench_vio.py --case memory_30 --case memory_120 --size 440 --log "$log"
 echo "results in $log"
