@@ -257,8 +257,9 @@ class Frontend:
                                      t_ref_ns=self.t_ref_ns, on_bad_interval="raise")
             except ValueError as e:
                 self.events["imu_interval_rejected"] += 1
-                if len(self.messages) < 50:
-                    self.messages.append(f"IMU interval {t0_ns}..{t1_ns} ns not used: {e}")
+                msg = f"IMU interval {t0_ns}..{t1_ns} ns not used: {e}"
+                if len(self.messages) < 50 and msg not in self.messages:
+                    self.messages.append(msg)
                 return None
             bias = self.kfs[-1].bias if self.kfs else np.zeros(6)
             pim = kernels.preintegrate_intervals(

@@ -1,7 +1,8 @@
 """End-to-end runs of the SLAM system on one tiny synthetic TUM-VI-rig sequence.
 
-Expensive (XLA compiles of the BA kernels): ONE sequence and exactly two ``run`` calls (VO and
-VIO with the noise-free ground-truth oracle), shared by every test via module-scoped fixtures.
+Expensive (XLA compiles of the BA kernels): ONE sequence and two shared ``run`` calls (VO and
+VIO with the noise-free ground-truth oracle, module-scoped fixtures), plus one run of the same
+sequence with injected faults (same compiled shapes).
 Independent references: the simulator's ground-truth poses and box world (point-to-surface
 distances computed here), evo's TUM reader for the written files.
 
@@ -234,6 +235,40 @@ def test_outputs_are_readable_by_independent_readers(vio, tmp_path):
         assert key in stats, key
     assert stats["frames"] == len(vio.trajectory.ts_ns) and stats["keyframes"] == len(vio.keyframes.ts_ns)
     assert stats["map_points"] == len(pts) and stats["mode"] == "vio" and stats["imu_initialized"] is True
+
+
+# ---------------------------------------------------------------------------------------------
+# faults during a run: the run goes on and says what happened
+# ---------------------------------------------------------------------------------------------
+def test_run_goes_on_through_dropped_frames_an_imu_gap_and_a_blocked_camera(syn):
+    """Three dropped frames, 0.3 s without IMU samples and camera 0 black for 0.5 s, with the
+    classical provider (DIS sees the black images): one pose per input frame, the IMU gap is
+    reported in the events and messages, and the keyframes stay within 5 cm of the ground truth
+    (measured 1.5 cm over the 3 s; 1.3 mm with the oracle)."""
+    from bamf_jax.io.types import ImuData, Sequence
+
+    seq = syn.to_sequence()
+    t0 = int(seq.frame_ts_ns[0])
+    idx = np.flatnonzero(~np.isin(np.arange(len(seq)), [30, 31, 32]))
+    imu = seq.imu
+    gap = (imu.ts_ns > t0 + 1_600_000_000) & (imu.ts_ns < t0 + 1_900_000_000)
+
+    def images(k):
+        im = seq.images(int(idx[k])).copy()
+        if 2.0 <= (seq.frame_ts_ns[idx[k]] - t0) * 1e-9 < 2.5:
+            im[0] = 0
+        return im
+
+    bad = Sequence(name="faults", calibration=seq.calibration, frame_ts_ns=seq.frame_ts_ns[idx],
+                   imu=ImuData(imu.ts_ns[~gap], imu.gyro[~gap], imu.accel[~gap]), load_images=images,
+                   ground_truth=seq.ground_truth, root="")
+    res = bamf_jax.slam.run(bad, tiny_cfg("vio"), flow="classical", progress=False)
+    assert np.array_equal(res.trajectory.ts_ns, bad.frame_ts_ns)
+    assert res.stats["events"]["imu_interval_rejected"] >= 1
+    assert any("IMU gap" in m for m in res.stats["messages"])
+    assert len(set(res.stats["messages"])) == len(res.stats["messages"])
+    assert res.stats["imu_initialized"] is True
+    assert ate(res.keyframes, syn.frame_ground_truth).stats.rmse < 0.05
 
 
 # ---------------------------------------------------------------------------------------------
