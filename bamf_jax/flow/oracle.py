@@ -26,17 +26,13 @@ import numpy as np
 
 from bamf_jax.flow._grid import sample
 from bamf_jax.flow.base import Correspondences, EdgeBatch
-from bamf_jax.geometry import Rig, reproject
+from bamf_jax.geometry import Rig, reproject_inverse_range
 
 
 @jax.jit
 def _reproject_edge(rig: Rig, a, b, T_w_bi, T_w_bj, disps, uv):
     """(uv in camera b, valid, inverse range of the point as seen from camera b)."""
-    uv_j, valid = reproject(rig.camera(a), rig.camera(b), T_w_bi, T_w_bj, rig.extrinsic(a), rig.extrinsic(b), disps, uv)
-    f, _ = rig.camera(a).unproject(uv)
-    T = rig.extrinsic(b) @ T_w_bj.inverse() @ T_w_bi @ rig.extrinsic(a).inverse()
-    P = jnp.einsum("ij,hwj->hwi", T.rotation().as_matrix(), f) + disps[..., None] * T.translation()[None, None, :]
-    return uv_j, valid, disps / jnp.maximum(jnp.linalg.norm(P, axis=-1), 1e-12)
+    return reproject_inverse_range(rig.camera(a), rig.camera(b), T_w_bi, T_w_bj, rig.extrinsic(a), rig.extrinsic(b), disps, uv)
 
 
 class OracleFlow:

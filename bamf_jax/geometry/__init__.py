@@ -19,5 +19,6 @@ from bamf_jax.geometry.camera import Camera as Camera
 from bamf_jax.geometry.camera import KannalaBrandt as KannalaBrandt
 from bamf_jax.geometry.camera import Pinhole as Pinhole
 from bamf_jax.geometry.reproject import reproject as reproject
+from bamf_jax.geometry.reproject import reproject_inverse_range as reproject_inverse_range
 from bamf_jax.geometry.reproject import reproject_jacobians as reproject_jacobians
 from bamf_jax.geometry.rig import Rig as Rig

@@ -50,11 +50,29 @@ def reproject(
     Returns ``(uv_j (..., 2), valid (...))``; valid means a valid back-projection in i, a
     non-negative finite inverse range, and a valid projection in j.
     """
+    uv_j, valid, _ = reproject_inverse_range(cam_i, cam_j, T_w_bi, T_w_bj, T_ci_b, T_cj_b, disps_i, uv_i)
+    return uv_j, valid
+
+
+def reproject_inverse_range(
+    cam_i: Camera,
+    cam_j: Camera,
+    T_w_bi: jaxlie.SE3,
+    T_w_bj: jaxlie.SE3,
+    T_ci_b: jaxlie.SE3,
+    T_cj_b: jaxlie.SE3,
+    disps_i: jnp.ndarray,
+    uv_i: jnp.ndarray,
+) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """``reproject`` plus the inverse range of each point seen from camera j, ``d_j = d_i / |P|``
+    (the homogeneous direction ``P = R f + t d_i`` is the point scaled by ``d_i``). For depth
+    warping (a z-buffer in camera j) and visibility tests."""
     f, ok_i = cam_i.unproject(uv_i)
     T_cj_ci = T_cj_b @ T_w_bj.inverse() @ T_w_bi @ T_ci_b.inverse()
     P = _apply(T_cj_ci.rotation().as_matrix(), T_cj_ci.translation(), f, disps_i)
     uv_j, ok_j = cam_j.project(P)
-    return uv_j, ok_i & ok_j & _valid_disp(disps_i)
+    d_j = disps_i / jnp.maximum(jnp.linalg.norm(P, axis=-1), jnp.finfo(P.dtype).tiny)
+    return uv_j, ok_i & ok_j & _valid_disp(disps_i), d_j
 
 
 def reproject_jacobians(

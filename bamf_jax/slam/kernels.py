@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import jaxlie
 
-from bamf_jax.geometry import Rig, reproject
+from bamf_jax.geometry import Rig, reproject, reproject_inverse_range
 from bamf_jax.imu import ImuNoise, Preintegrated, bias_corrected, preintegrate
 
 
@@ -84,16 +84,12 @@ def warp_disps(rig: Rig, T_w_src: jaxlie.SE3, T_w_dst: jaxlie.SE3, disps_src, ma
     grid = rig.camera(0).pixel_grid()
     out = [jnp.zeros(h * w + 1, disps_src.dtype) for _ in range(C)]
     for a in range(C):
-        f, ok_a = rig.camera(a).unproject(grid)
         d = disps_src[a]
-        ok_a = ok_a & mask_src[a] & jnp.isfinite(d) & (d > 0)
         for b in range(C):
-            T = rig.extrinsic(b) @ T_w_dst.inverse() @ T_w_src @ rig.extrinsic(a).inverse()
-            P = jnp.einsum("ij,hwj->hwi", T.rotation().as_matrix(), f) + d[..., None] * T.translation()[None, None, :]
-            uv, ok_b = rig.camera(b).project(P)
+            uv, ok, inv_range = reproject_inverse_range(rig.camera(a), rig.camera(b), T_w_src, T_w_dst, rig.extrinsic(a),
+                                                        rig.extrinsic(b), d, grid)
             u, v = jnp.round(uv[..., 0]).astype(jnp.int32), jnp.round(uv[..., 1]).astype(jnp.int32)
-            ok = ok_a & ok_b & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            ok = ok & mask_src[a] & (d > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
             idx = jnp.where(ok, v * w + u, h * w)  # the last entry collects the rejects
-            inv_range = d / jnp.maximum(jnp.linalg.norm(P, axis=-1), 1e-9)
             out[b] = out[b].at[idx.reshape(-1)].max(jnp.where(ok, inv_range, 0.0).reshape(-1))
     return jnp.stack([o[: h * w].reshape(h, w) for o in out])

@@ -8,7 +8,7 @@ import jaxlie
 import numpy as np
 import pytest
 
-from bamf_jax.geometry import Rig, reproject, reproject_jacobians, transforms
+from bamf_jax.geometry import Rig, reproject, reproject_inverse_range, reproject_jacobians, transforms
 from tests.geometry.calib import hilti2022_cameras, tumvi_cameras
 
 
@@ -56,6 +56,11 @@ def test_reprojection_equals_direct_projection(tumvi_rig, hilti_rig):
         m = np.asarray(valid)
         assert m.sum() > 100  # front/side pairs of the Hilti rig overlap only at the edges
         np.testing.assert_allclose(np.asarray(uv_j)[m], np.asarray(uv_ref)[m], atol=2e-3)
+        # ... and the inverse range seen from camera j is 1 / |p_cj| of the metric point
+        uv_r, valid_r, d_j = reproject_inverse_range(cam_i, cam_j, T_w_bi, T_w_bj, T_ci_b, T_cj_b, d, uv)
+        np.testing.assert_array_equal(np.asarray(valid_r), np.asarray(valid))
+        np.testing.assert_array_equal(np.asarray(uv_r), np.asarray(uv_j))
+        np.testing.assert_allclose(np.asarray(d_j)[m], 1.0 / np.linalg.norm(np.asarray(p_cj), axis=-1)[m], rtol=1e-5)
 
 
 def test_points_at_infinity_follow_rotation_only(tumvi_rig):
