@@ -188,6 +188,7 @@ class Frontend:
         self.lost_streak = 0
         self.t_ref_ns: int | None = None
         self._pending_relpose: dict[int, RelativePoseFactor] = {}
+        self._empty = None  # padding Preintegrated, built on first use (``_empty_pim``)
         self._ba = {
             False: BAConfig(iters=cfg.local_iters, inertial=False, weight_scale=(cfg.stride / cfg.pixel_sigma) ** 2,
                             huber_delta=cfg.huber_px, robust=cfg.robust),
@@ -226,7 +227,7 @@ class Frontend:
             flow = self._mean_flow(last, index, images)
         gap = (ts_ns - last.ts_ns) * 1e-9
         if flow < self.cfg.filter_thresh and gap < self.cfg.max_keyframe_gap_s and not force_keyframe:
-            pim = self._imu_between(last.ts_ns, ts_ns) if self.noise is not None else None
+            pim = self._imu_between(last.ts_ns, ts_ns)
             T, _ = self._predict(last, ts_ns, pim)
             T_ref_frame = _np_se3(_se3(last.T_w_b).inverse() @ _se3(T))
             self.frames.append(FrameRecord(index, int(ts_ns), last.key, T_ref_frame, False, self.inertial and pim is not None,
@@ -269,11 +270,11 @@ class Frontend:
             )
         return jax.tree.map(lambda x: x[0], pim)
 
-    def _predict(self, last: Keyframe, ts_ns: int, pim=None):
+    def _predict(self, last: Keyframe, ts_ns: int, pim):
         """Predicted (T_w_b (7,), v (3,)) at ``ts_ns``: IMU propagation once initialised, else a
-        constant-velocity model on the last two keyframes (in VIO with the gyroscope's rotation)."""
+        constant-velocity model on the last two keyframes (in VIO with the gyroscope's rotation).
+        ``pim``: ``_imu_between(last.ts_ns, ts_ns)`` (None where the IMU does not cover it)."""
         if self.inertial:
-            pim = pim if pim is not None else self._imu_between(last.ts_ns, ts_ns)
             if pim is not None:
                 T, v = kernels.imu_predict(pim, _se3(last.T_w_b), jnp.asarray(last.v, jnp.float32), jnp.asarray(last.bias, jnp.float32),
                                            jnp.asarray(self.gravity_w, jnp.float32), jnp.float32(self.scale))
@@ -290,15 +291,10 @@ class Frontend:
             # Before the IMU is initialised the gyroscope alone already gives the rotation
             # (R_j = R_i ΔR_ij; body-relative, so valid in the vision frame too): fast turns
             # are predicted instead of extrapolated.
-            pim = pim if pim is not None else self._imu_between(last.ts_ns, ts_ns)
             if pim is not None:
                 R = kernels.imu_rotate(pim, _se3(last.T_w_b), jnp.asarray(last.bias, jnp.float32))
                 T = np.concatenate([np.asarray(R.wxyz, np.float64), T[4:]])
         return T, last.v.copy()
-
-    def _predict_relative(self, last: Keyframe, ts_ns: int) -> np.ndarray:
-        T, _ = self._predict(last, ts_ns)
-        return _np_se3(_se3(last.T_w_b).inverse() @ _se3(T))
 
     def _mean_flow(self, last: Keyframe, index: int, images: np.ndarray) -> float:
         """Mean flow (grid px) of camera 0 between the last keyframe and this frame (the provider's estimate)."""
@@ -593,7 +589,7 @@ class Frontend:
 
     def _empty_pim(self):
         """A padding ``Preintegrated`` (no samples integrated) with the shapes of a real one."""
-        if getattr(self, "_empty", None) is None:
+        if self._empty is None:
             M = self.cfg.imu_capacity
             z = jnp.zeros((1, M), jnp.float32)
             pim = kernels.preintegrate_intervals(z, jnp.zeros((1, M, 3)), jnp.zeros((1, M, 3)), jnp.zeros((1, M), bool),
