@@ -102,7 +102,7 @@ class SlamConfig:
     DROID's max_factors 48 with one depth map per keyframe, 96 with two or more: a window of
     8 + 2 keyframes then has 60–110 candidate edges, and 48 dropped distance-1 edges. Measured
     (256 px, DIS, VIO): TUM-VI room1 60 s 0.066% → 0.031% of the path, Hilti exp06 4-camera
-    40 s 2.48 → 1.91 cm, for 12–30% more wall time."""
+    40 s 2.48 → 1.91 cm, for more wall time (Hilti 107 → 120 s, +12%; TUM-VI 60 s 176 → 250 s, +42%)."""
 
     # --- presets -----------------------------------------------------------------------------
     @classmethod
