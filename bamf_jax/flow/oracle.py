@@ -66,11 +66,13 @@ class OracleFlow:
         self._rng = np.random.default_rng(seed)
         self._grid = np.asarray(rig_grid.camera(0).pixel_grid())
         self._disp_cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._inv_cache: dict[tuple[int, int], np.ndarray] = {}  # native-resolution inverse ranges
         self._cache: dict[tuple[int, int, int, int], tuple[np.ndarray, np.ndarray]] = {}
 
     def forget(self, keys: set[int]) -> None:
         self._cache = {k: v for k, v in self._cache.items() if k[0] not in keys and k[2] not in keys}
         self._disp_cache = {k: v for k, v in self._disp_cache.items() if k[0] not in keys}
+        self._inv_cache = {k: v for k, v in self._inv_cache.items() if k[0] not in keys}
 
     def true_disps(self, frame_index: int, cam: int) -> tuple[np.ndarray, np.ndarray]:
         """Ground-truth inverse ranges (h, w) at the grid centres of ``cam``, and their validity."""
@@ -90,8 +92,13 @@ class OracleFlow:
         return self._disp_cache[key]
 
     def _native(self, frame_index: int, cam: int) -> np.ndarray:
-        rng_map = np.asarray(self._ranges(frame_index)[cam], np.float32)
-        return np.where(rng_map > 0, 1.0 / np.maximum(rng_map, 1e-9), 0.0).astype(np.float32)
+        """Inverse ranges of ``cam`` at the data's resolution (0 = no surface), loaded once per
+        frame and camera (the visibility test of every edge into a keyframe reads them)."""
+        key = (frame_index, cam)
+        if key not in self._inv_cache:
+            rng_map = np.asarray(self._ranges(frame_index)[cam], np.float32)
+            self._inv_cache[key] = np.where(rng_map > 0, 1.0 / np.maximum(rng_map, 1e-9), 0.0).astype(np.float32)
+        return self._inv_cache[key]
 
     def _exact(self, fi: int, fj: int, a: int, b: int):
         d, ok = self.true_disps(fi, a)

@@ -91,8 +91,10 @@ def test_same_seed_same_targets_and_cache_forget(flow_scene):
     np.testing.assert_array_equal(ta, b.correspond(_batch(flow_scene, e)).target)
     # Cached: the same edge asked again gives the same noisy targets (not a fresh draw).
     np.testing.assert_array_equal(ta, a.correspond(_batch(flow_scene, e)).target)
+    assert (3, 0) in a._inv_cache
     a.forget({3})
     assert not a._cache and (0, 0) in a._disp_cache  # frame 0's depth stays, edge to 3 gone
+    assert (3, 0) not in a._inv_cache  # frame 3's range map (visibility test) is dropped too
     assert not np.array_equal(ta, a.correspond(_batch(flow_scene, e)).target)  # recomputed with new noise
 
 
