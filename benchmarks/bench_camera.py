@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import platform
 import time
-from pathlib import Path
 
 import cv2
 import jax
@@ -21,8 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from bamf_jax.io import read_kalibr
+from bamf_jax.sim.rigs import real_data_dir
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+REAL = real_data_dir()  # ../shared/data/real, or $BAMF_SHARED/data/real
 
 
 def _median_time(fn, repeats):

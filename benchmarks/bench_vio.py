@@ -33,7 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+from bamf_jax.sim.rigs import real_data_dir
+
+REAL = real_data_dir()  # ../shared/data/real, or $BAMF_SHARED/data/real
 HILTI_GT = REAL / "hilti2022" / "groundtruth_2022" / "exp_06_construction_upper_level_hard_2022-03-03-12-08-37_imu.txt"
 TUMVI_GT = REAL / "tumvi" / "groundtruth" / "dataset-room1_512_16.csv"
 
@@ -156,7 +158,6 @@ def main() -> None:
     ap.add_argument("--progress", action="store_true")
     ap.add_argument("--log", default="benchmarks/vio_results.jsonl")
     args = ap.parse_args()
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from bamf_jax.commands._common import enable_compilation_cache
 
     enable_compilation_cache()
