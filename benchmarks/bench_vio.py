@@ -27,9 +27,7 @@ import argparse
 import json
 import platform
 import resource
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
