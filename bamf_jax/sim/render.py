@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from bamf_jax.sim.world import World, texture
+from bamf_jax.sim.world import World, texture, wrap
 
 _EPS_T = 1e-4  # metres; hits closer than this are ignored (no self-hits, no hits behind)
 _FAR = 1e4
@@ -149,6 +149,8 @@ def _shade(world: World, o_w, R_w_c, bear, rng, i_best) -> jnp.ndarray:
     ax1 = ~ax0 & (dist[1] <= dist[2])
     axis = jnp.where(ax0, 0, jnp.where(ax1, 1, 2))
     face = 2 * axis + jnp.where(ax0, side[0], jnp.where(ax1, side[1], side[2]))
+    if world.tex_period is not None:  # translated copies of boxes share their texture
+        p = [wrap(p[i], jnp.take(world.tex_period[:, i], i_best)) for i in range(3)]
     u = jnp.where(ax0, p[1], p[0])
     v = jnp.where(axis == 2, p[1], p[2])
     idx = i_best * 6 + face
@@ -252,6 +254,8 @@ def surface_intensity(world: World, p_w: np.ndarray) -> np.ndarray:
     idx = surface_id(world, p)
     face = idx % 6
     axis = face // 2
+    if world.tex_period is not None:
+        p = wrap(p, np.asarray(world.tex_period)[idx // 6])
     u = np.where(axis == 0, p[:, 1], p[:, 0])
     v = np.where(axis == 2, p[:, 1], p[:, 2])
     tab = lambda a: jnp.asarray(np.asarray(a).reshape(-1)[idx])  # noqa: E731

@@ -50,6 +50,9 @@ class World:
     contrast: np.ndarray
     freq: np.ndarray
     checker: np.ndarray
+    tex_period: np.ndarray | None = None
+    """(B,3) metres or None: texture coordinates of box b wrap with this period per axis (0: no
+    wrap), so translated copies of a box look identical (:func:`twin_rooms`)."""
     shell: tuple[bool, ...] = flax.struct.field(pytree_node=False, default=())
     names: tuple[str, ...] = flax.struct.field(pytree_node=False, default=())
 
@@ -69,12 +72,12 @@ class World:
 
     def with_face(self, box: str | int, face: int | None = None, *, contrast: float | None = None,
                   base: float | None = None, freq: float | None = None,
-                  checker: float | None = None) -> World:
+                  checker: float | None = None, seed: int | None = None) -> World:
         """A copy with texture parameters of one face (or all faces of ``box`` if ``face`` is None)."""
         b = self.index(box) if isinstance(box, str) else int(box)
         faces = slice(None) if face is None else int(face)
         out = {}
-        for key, val in (("contrast", contrast), ("base", base), ("freq", freq), ("checker", checker)):
+        for key, val in (("contrast", contrast), ("base", base), ("freq", freq), ("checker", checker), ("seed", seed)):
             arr = np.array(getattr(self, key))
             if val is not None:
                 arr[b, faces] = val
@@ -139,6 +142,14 @@ class WorldBuilder:
 
 # ---------------------------------------------------------------------------------------------
 # Texture (JAX, elementwise; evaluated at the hit point by the renderer)
+
+def wrap(x, period):
+    """``x`` wrapped into ``[0, period)`` where ``period > 0``, unchanged where it is 0 (numpy or
+    JAX arrays; the texture coordinate of boxes with a ``tex_period``)."""
+    xp = jnp if isinstance(x, jnp.ndarray) or isinstance(period, jnp.ndarray) else np
+    safe = xp.where(period > 0, period, 1.0)
+    return xp.where(period > 0, x - safe * xp.floor(x / safe), x)
+
 
 def _hash(ix: jnp.ndarray, iy: jnp.ndarray, seed: jnp.ndarray) -> jnp.ndarray:
     """Integer lattice hash -> [0, 1). Wrapping uint32 arithmetic (xxHash-style mixing)."""
@@ -276,6 +287,50 @@ def floor_plan(rooms_x: int = 2, rooms_y: int = 2, room_size=(5.0, 4.0), height:
     return _apply_low_texture(wb.build(), low_texture)
 
 
+def twin_rooms(room_size=(5.0, 4.0), height: float = 2.8, *, seed: int = 0, door: float = 1.2, wall: float = 0.12,
+               clutter: int = 5, keep_clear: np.ndarray | None = None, clearance: float = 0.5,
+               freq: float = DEFAULT_FREQ, contrast: float = DEFAULT_CONTRAST) -> World:
+    """Two identical rooms side by side along x, joined by a door: room A ``[0, W]``, room B
+    ``[W + wall, 2W + wall]`` (``W, D = room_size``), B a copy of A translated by ``P = W + wall``
+    (same furniture, same textures: every box's texture wraps with period ``P`` in x, and the
+    walls' faces are paired so that B's walls look like A's). Only the door differs (on A's +x
+    wall, on B's −x wall). The repeated-texture trap for appearance retrieval: a keyframe in B
+    matches its twin in A, and only the pose graph can tell them apart.
+
+    ``keep_clear``: trajectory points in either room; furniture stays ``clearance`` away from
+    them and from their images in the other room."""
+    W, D = room_size
+    P = W + wall
+    wb = WorldBuilder(seed=seed, freq=freq, contrast=contrast)
+    wb.add("room", (0.0, 0.0, 0.0), (2 * W + wall, D, height), shell=True)
+    lintel = min(2.1, height - 0.1)
+    yc = 0.5 * D
+    wb.add("div_a", (W, 0.0, 0.0), (P, yc - door / 2, height))
+    wb.add("div_b", (W, yc + door / 2, 0.0), (P, D, height))
+    wb.add("div_l", (W, yc - door / 2, lintel), (P, yc + door / 2, height))
+    kc = None
+    if keep_clear is not None:
+        k = np.asarray(keep_clear, np.float64).reshape(-1, 3)
+        kc = np.concatenate([k, k - [P, 0.0, 0.0], k + [P, 0.0, 0.0]])
+    n0 = len(wb._rows)
+    _add_clutter(wb, np.array([wall, 0.0, 0.0]), np.array([W - wall, D, height]), clutter, kc, clearance,
+                 np.random.default_rng(seed + 1), prefix="a_")
+    for row in list(wb._rows[n0:]):  # B's furniture: A's, translated, same texture parameters
+        name, lo, hi, shell, *tex = row
+        wb._rows.append((name.replace("a_", "b_", 1), lo + [P, 0.0, 0.0], hi + [P, 0.0, 0.0], shell, *tex))
+    w = wb.build()
+    seed_, base, con, fr, chk = (np.array(getattr(w, k)) for k in ("seed", "base", "contrast", "freq", "checker"))
+    r, divs = w.index("room"), [w.index(n) for n in ("div_a", "div_b", "div_l")]
+    for arr in (seed_, base, con, fr, chk):
+        for d in divs:
+            arr[d, 0] = arr[divs[0], 0]  # A's +x wall: one texture over the three divider boxes
+            arr[d, 1] = arr[r, 0]  # B's −x wall looks like A's −x wall
+        arr[r, 1] = arr[divs[0], 0]  # B's +x wall looks like A's +x wall
+    period = np.zeros((w.num_boxes, 3), np.float32)
+    period[:, 0] = P
+    return w.replace(seed=seed_, base=base, contrast=con, freq=fr, checker=chk, tex_period=period)
+
+
 def stairs(steps: int = 8, step_rise: float = 0.18, step_run: float = 0.3, width: float = 1.2,
            origin=(0.0, 0.0, 0.0)) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """Boxes of a straight staircase rising along +x (to add to a builder or a preset)."""
@@ -363,4 +418,4 @@ def _apply_low_texture(world: World, names: tuple[str, ...]) -> World:
     return world
 
 
-PRESETS = ("room", "corridor", "floor", "stairs")
+PRESETS = ("room", "corridor", "floor", "stairs", "twin")
