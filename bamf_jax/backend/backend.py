@@ -4,7 +4,10 @@
 chunk enter the store; for each, the loop search (frame distance under the current estimates)
 proposes up to ``max_candidates`` older keyframes; each candidate's loop edges (DIS flow,
 warm-started at the predicted reprojection, both directions, every depth camera) are verified
-(confident fraction, refined median residual, χ² gate); an accepted loop, or every ``every``
+(confident fraction, refined median residual, χ² gate). A keyframe whose frame-distance
+search found no loop asks the appearance retrieval (ORB bag of words): its best-scoring older
+keyframes get a relative pose from PnP on ORB matches, and the same dense edges and
+verification start from that pose instead of the current estimates; an accepted loop, or every ``every``
 keyframes, runs the semi-pose-graph BA; the frontend's window then moves rigidly with the
 correction of the newest stored keyframe (``slam.gauge.apply_gauge``), so tracking continues
 in the corrected world. ``finish`` adds the keyframes still in the window and runs the final
@@ -16,6 +19,7 @@ Rejected candidates are counted by reason (``stats["loops_rejected"]``), never u
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import jax
@@ -44,7 +48,8 @@ class Loop:
     cov: np.ndarray
     sigma2: float
     edges: dict  # ii/jj as keys (not indices), ca, cb, target, weight
-    detector: str = "frame_distance"
+    detector: str = "frame_distance"  # or "appearance"
+    score: float = float("nan")  # the normalised BoW score (appearance loops)
 
 
 @jax.jit
@@ -59,25 +64,37 @@ def _yaw_only(R: np.ndarray) -> np.ndarray:
 
 
 class Backend:
-    def __init__(self, cfg: BackendConfig, model, prep, inertial: bool):
+    def __init__(self, cfg: BackendConfig, rig, num_depth: int, stride: int, buffer: int, inertial: bool):
+        """``rig``: the processing-size rig, depth cameras first (the frontend's ``prep.rig``);
+        ``num_depth`` depth maps per keyframe at 1/``stride``; ``buffer`` the frontend's window
+        (the default loop gap)."""
         from bamf_jax.flow.classical import ClassicalFlow
         from bamf_jax.slam.driver import lens_masks
 
-        self.cfg, self.model, self.inertial = cfg, model, inertial
-        d = model.dims
-        W, H = prep.cfg.image_size
-        self.rig = model.rig
-        self.store = KeyframeStore(d.C, d.h, d.w, prep.rig.num_cameras, H, W)
-        self.flow = ClassicalFlow(lens_masks(prep.rig), stride=prep.cfg.stride, warm_start=True)
+        self.cfg, self.inertial = cfg, inertial
+        W, H = int(rig.width), int(rig.height)
+        grid = rig.feature_grid(stride)
+        self.rig = grid
+        self.store = KeyframeStore(num_depth, int(grid.height), int(grid.width), rig.num_cameras, H, W)
+        self.flow = ClassicalFlow(lens_masks(rig), stride=stride, warm_start=True)
+        self.prep_rig, self.stride = rig, stride
+        self.vocab = None
+        if cfg.retrieval:
+            from bamf_jax.backend import retrieval as RT
+
+            self.vocab = RT.Vocabulary.load(cfg.vocabulary or RT.DEFAULT_VOCABULARY)
+            self.orb_masks = RT.lens_patch_masks(lens_masks(rig), W)
+            self.rig_tables = RT.RigTables.of(rig)
         self.thresh = cfg.loop_thresh_at(W)
-        self.min_gap = cfg.min_gap or d.N
+        self.min_gap = cfg.min_gap or buffer
         self.loops: list[Loop] = []
         self.rejected: dict[str, int] = {}
         self.candidates = 0
+        self.candidates_by = {"frame_distance": 0, "appearance": 0}
         self.gate_d2: list[float] = []
         self.calls: list[dict] = []
-        self.timing = {"loop_search": 0.0, "loop_edges": 0.0, "verification": 0.0, "semi_pose_graph_ba": 0.0,
-                       "final_ba": 0.0}
+        self.timing = {"loop_search": 0.0, "retrieval": 0.0, "loop_edges": 0.0, "verification": 0.0,
+                       "semi_pose_graph_ba": 0.0, "final_ba": 0.0}
         self._since_ba = 0
         self._pending_loops = 0
         self.peak_store_bytes = 0
@@ -94,54 +111,130 @@ class Backend:
             return state
         self.store.sync(self._world(state))
         for r in records:
-            self.store.add(r)
-            self._since_ba += 1
-            self._pending_loops += int(self._search(len(self.store) - 1))
+            self.add_keyframe(r)
         self.peak_store_bytes = max(self.peak_store_bytes, self.store.nbytes())
         due_loop = self._pending_loops > 0 and self._since_ba >= self.cfg.min_interval
         if due_loop or (self.cfg.every and self._since_ba >= self.cfg.every):
             state = self._optimize_and_move(state, "loop" if self._pending_loops else "periodic")
         return state
 
+    def add_keyframe(self, r: dict) -> bool:
+        """One retired-keyframe record (store world) into the store, then its loop search
+        (frame distance, else appearance); True when a loop was accepted."""
+        self.store.add(r, self._features(r))
+        self._since_ba += 1
+        found = self._search(len(self.store) - 1)
+        self._pending_loops += int(found)
+        return found
+
+    def _features(self, r: dict):
+        if self.vocab is None:
+            return None
+        from bamf_jax.backend import retrieval as RT
+
+        t0 = time.perf_counter()
+        f = RT.describe(np.asarray(r["images"], np.uint8), self.orb_masks, self.vocab)
+        self.timing["retrieval"] += time.perf_counter() - t0
+        return f
+
     # ------------------------------------------------------------------ loop search
     def _search(self, b: int) -> bool:
+        found = self._search_distance(b)
+        if not found and self.vocab is not None:
+            found = self._search_appearance(b)
+        return found
+
+    def _near_accepted(self, a: int, b: int) -> bool:
+        idx = self.store.index
+        return any(abs(idx[lp.key_a] - a) <= self.cfg.nms and abs(idx[lp.key_b] - b) <= self.cfg.nms for lp in self.loops)
+
+    def _search_appearance(self, b: int) -> bool:
+        """DBoW2-style: scores of b's BoW vector against every keyframe older than the gap,
+        normalised by its score with the previous keyframe; the best above the threshold are
+        verified from a PnP pose. Keyframes the frame distance already saw as near are skipped
+        (they were its candidates)."""
+        from bamf_jax.backend import retrieval as RT
+
+        st, cfg = self.store, self.cfg
+        n_old = b - self.min_gap
+        if n_old <= 0 or b < 1:
+            return False
+        t0 = time.perf_counter()
+        F = st.features
+        v = F[b].bow
+        ref = float(RT.scores(v, F[b - 1].bow[None])[0])
+        s = RT.scores(v, np.stack([f.bow for f in F[:n_old]]))
+        eta = s / max(ref, 1e-6)
+        self.timing["retrieval"] += time.perf_counter() - t0
+        tried = 0
+        for a in (int(x) for x in np.argsort(-eta)):
+            if tried >= cfg.retrieval_candidates or eta[a] < cfg.retrieval_min_score:
+                break
+            if a in self._distance_near or self._near_accepted(a, b):
+                continue
+            tried += 1
+            self.candidates += 1
+            self.candidates_by["appearance"] += 1
+            t0 = time.perf_counter()
+            pose = RT.relative_pose(self.rig_tables, self.stride, F[a], F[b], st.disps[a], st.conf[a],
+                                    min_inliers=cfg.pnp_min_inliers)
+            self.timing["retrieval"] += time.perf_counter() - t0
+            if "T_ab" not in pose:
+                self._reject("appearance/" + pose["reason"])
+                continue
+            if self._verify(a, b, float(self._last_d[a]), T_b=L._compose(st.T_w_b[a], pose["T_ab"]), detector="appearance",
+                            score=float(eta[a])):
+                return True
+        return False
+
+    def _search_distance(self, b: int) -> bool:
         st, cfg = self.store, self.cfg
         t0 = time.perf_counter()
         n_old = b - self.min_gap
+        self._distance_near = set()
         if n_old <= 0:
             return False
         d = L.frame_distances(self.rig, st.T_w_b[b], st.disps[b, 0], st.T_w_b[:n_old], st.disps[:n_old, 0], cfg.min_valid)
         self.timing["loop_search"] += time.perf_counter() - t0
         order = [int(a) for a in np.argsort(d) if d[a] < self.thresh]
+        self._distance_near, self._last_d = set(order), d
         accepted = False
         tried = 0
         for a in order:
             if tried >= cfg.max_candidates:
                 break
-            if any(abs(st.index[lp.key_a] - a) <= cfg.nms and abs(st.index[lp.key_b] - b) <= cfg.nms for lp in self.loops):
+            if self._near_accepted(a, b):
                 continue
             tried += 1
             self.candidates += 1
+            self.candidates_by["frame_distance"] += 1
             ok = self._verify(a, b, float(d[a]))
             accepted |= ok
             if ok:
                 break
         return accepted
 
-    def _reject(self, reason: str) -> bool:
+    def _reject(self, reason: str, detector: str = "frame_distance") -> bool:
+        if detector != "frame_distance" and "/" not in reason:
+            reason = f"{detector}/{reason}"
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
         return False
 
-    def _verify(self, a: int, b: int, dist: float) -> bool:
+    def _verify(self, a: int, b: int, dist: float, T_b: np.ndarray | None = None, detector: str = "frame_distance",
+                score: float = float("nan")) -> bool:
+        """Loop edges and the three checks. ``T_b``: b's pose to start from (appearance loops:
+        from PnP; default the current estimate). The gate always compares with the graph's
+        current relative pose."""
         st, cfg = self.store, self.cfg
         C = st.C
+        reject = functools.partial(self._reject, detector=detector)
         t0 = time.perf_counter()
         # Loop edges: every depth camera, both directions (slot 0 = a, slot 1 = b).
         ii = np.array([0] * C + [1] * C, np.int32)
         jj = 1 - ii
         ca = np.array(list(range(C)) * 2, np.int32)
         cb = ca.copy()
-        T = np.stack([st.T_w_b[a], st.T_w_b[b]])
+        T = np.stack([st.T_w_b[a], st.T_w_b[b] if T_b is None else T_b])
         disps = np.stack([st.disps[a], st.disps[b]])
         coords, valid = jax.device_get(reproject_edges(self.rig, jaxlie.SE3(jnp.asarray(T, jnp.float32)),
                                                        jnp.asarray(disps, jnp.float32), ii, jj, ca, cb))
@@ -159,25 +252,25 @@ class Backend:
             lens = self.flow._grid_valid[ca]
             confident = float(np.sum((w > 0.5) & lens) / max(np.sum(lens), 1))
             if confident < cfg.min_confident:
-                return self._reject("few_confident")
+                return reject("few_confident")
             ref = L.refine_loop(self.rig, T[0], T[1], disps[0], disps[1], ii, jj, ca, cb, corr.target, corr.weight)
             if ref["status"] != 0 or not np.isfinite(ref["median_px"]):
-                return self._reject("refinement_failed")
+                return reject("refinement_failed")
             if ref["median_px"] > cfg.max_residual_px:
-                return self._reject("residual")
-            T_ab_graph = L._compose(L._inverse(T[0]), T[1])
+                return reject("residual")
+            T_ab_graph = L._compose(L._inverse(st.T_w_b[a]), st.T_w_b[b])
             chain = self._chain(a, b)
             if chain is None:
-                return self._reject("no_graph_path")
+                return reject("no_graph_path")
             ok, d2, _ = L.gate(T_ab_graph, ref["T_ab"], L.chain_covariance(chain), ref["cov"], cfg.gate_cov_scale,
                                cfg.gate_prob)
             self.gate_d2.append(d2 / cfg.gate_cov_scale)  # the uninflated d², for calibrating κ
             if not ok:
-                return self._reject("chi2_gate")
+                return reject("chi2_gate")
             keys = np.array([st.keys[a], st.keys[b]])
             self.loops.append(Loop(st.keys[a], st.keys[b], dist, confident, ref["median_px"], d2, ref["T_ab"], ref["cov"],
                                    ref["sigma2"], dict(ii=keys[ii], jj=keys[jj], ca=ca, cb=cb, target=corr.target,
-                                                       weight=corr.weight)))
+                                                       weight=corr.weight), detector, score))
             return True
         finally:
             self.timing["verification"] += time.perf_counter() - t0
@@ -259,7 +352,7 @@ class Backend:
         """The keyframes still in the window join the store; the final global optimisation."""
         self.store.sync(self._world(state))
         for r in window_records:
-            self.store.add(r)
+            self.store.add(r, self._features(r))
         if len(self.store) > 1:
             self._run_ba(self.cfg.final_iters, "final")
         self.peak_store_bytes = max(self.peak_store_bytes, self.store.nbytes())
@@ -274,7 +367,9 @@ class Backend:
             "store_bytes_per_keyframe": self.store.bytes_per_keyframe(),
             "store_peak_mb": self.peak_store_bytes / 2**20,
             "loop_candidates": self.candidates,
+            "loop_candidates_by_detector": dict(self.candidates_by),
             "loops_accepted": len(self.loops),
+            "loops_accepted_by_detector": {k: sum(lp.detector == k for lp in self.loops) for k in self.candidates_by},
             "loops_rejected": dict(self.rejected),
             "gate_d2_uninflated": None if not self.gate_d2 else {
                 "n": len(self.gate_d2), "median": float(np.median(self.gate_d2)),
@@ -283,12 +378,15 @@ class Backend:
             "ba_calls_detail": self.calls[-20:],
             "timing_s": dict(self.timing),
             "loop_flow": "classical (DIS, warm-started at the predicted reprojection)",
+            "retrieval": None if self.vocab is None else {"vocabulary_words": self.vocab.size,
+                                                          "vocabulary": self.vocab.source},
         }
 
     def loop_rows(self) -> list[dict]:
         return [{"key_a": lp.key_a, "key_b": lp.key_b, "distance_px": lp.distance, "confident": lp.confident,
                  "median_residual_px": lp.median_px, "d2": lp.d2,
-                 "correspondences": int(np.sum(lp.edges["weight"][..., 0] > 0.5)), "detector": lp.detector}
+                 "correspondences": int(np.sum(lp.edges["weight"][..., 0] > 0.5)), "detector": lp.detector,
+                 "score": lp.score}
                 for lp in self.loops]
 
 

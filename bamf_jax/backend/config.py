@@ -54,6 +54,21 @@ class BackendConfig:
     loop_edge_capacity: int = 32
     """Loop reprojection edges in one BA (the newest loops); older loops enter as relative pose
     factors (their refined T_ab and covariance), so a call stays bounded."""
+    retrieval: bool = True
+    """Appearance retrieval (ORB bag of words, :mod:`bamf_jax.backend.retrieval`) for the keyframes
+    whose frame-distance search found no loop: it sees revisits after drift the current estimates
+    cannot (the candidate's pose comes from PnP on ORB matches, then the same dense verification)."""
+    retrieval_min_score: float = 0.3
+    """Appearance candidates: DBoW2's normalised score η = s(b, a) / s(b, b−1) (the score with the
+    previous keyframe, the best a revisit can look) at least this."""
+    retrieval_candidates: int = 2
+    """Appearance candidates verified per keyframe (highest score first; 2, because a repeated
+    place scores as high as the true one and only the verification tells them apart)."""
+    pnp_min_inliers: int = 15
+    """The appearance candidate's PnP (RANSAC on ORB matches) needs this many inliers."""
+    vocabulary: str | None = None
+    """The ORB vocabulary file; None: the one shipped with the package (trained on synthetic
+    images, ``python -m bamf_jax.backend.retrieval``)."""
     gravity_information: float = 1e8
     """VIO: information (rad⁻²) of the prior holding each keyframe's roll and pitch (gravity is
     observable; a loop corrects yaw and position, as in a 4-DoF pose graph)."""
@@ -71,7 +86,15 @@ class BackendConfig:
         for name in ("min_gap", "nms", "every", "min_interval"):
             if getattr(self, name) < 0:
                 raise ValueError(f"BackendConfig.{name}={getattr(self, name)!r} must be >= 0")
-        for name in ("max_candidates", "iters", "final_iters", "loop_edge_capacity"):
+        if not 0 <= self.retrieval_min_score <= 1:
+            raise ValueError(f"BackendConfig.retrieval_min_score={self.retrieval_min_score!r} must be in [0, 1]")
+        if self.vocabulary is not None:
+            from pathlib import Path
+
+            if not Path(self.vocabulary).is_file():
+                raise ValueError(f"BackendConfig.vocabulary={self.vocabulary!r}: file not found")
+        for name in ("max_candidates", "iters", "final_iters", "loop_edge_capacity", "retrieval_candidates",
+                     "pnp_min_inliers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"BackendConfig.{name}={getattr(self, name)!r} must be >= 1")
 

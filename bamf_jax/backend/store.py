@@ -10,7 +10,8 @@ rigid correction (``apply_gauge``) and :meth:`set_world` records the new gauge.
 What one keyframe costs (``bytes_per_keyframe``): its pose (7 float64), the depth maps and
 confidences at 1/8 resolution (C × h × w, float32 and float16), the images at the processing
 size (cams × H × W uint8; loop edges compute flow on them) and its relative-pose factors
-(key pair, 7 + 36 float64). The store grows linearly with keyframes and never touches the
+(key pair, 7 + 36 float64), and with appearance retrieval its ORB features (camera, pixel,
+32-byte descriptor each) and bag-of-words vector (``K`` float32). The store grows linearly with keyframes and never touches the
 device: a backend call moves only the poses (and the depth maps of the loop keyframes).
 """
 
@@ -46,6 +47,7 @@ class KeyframeStore:
         self._conf = np.zeros((capacity, C, h, w), np.float16)
         self._images = np.zeros((capacity, cams, H, W), np.uint8)
         self.factors: list[RelFactor] = []
+        self.features: list = []  # retrieval.Features per entry (empty without retrieval)
         self.world = (1.0, np.array([1.0, 0, 0, 0]), np.zeros(3))
 
     def __len__(self) -> int:
@@ -68,14 +70,12 @@ class KeyframeStore:
         return self._images[: len(self)]
 
     def bytes_per_keyframe(self) -> int:
-        per = 7 * 8 + self.C * self.h * self.w * (4 + 2) + self.cams * self.H * self.W + 8
-        nf = len(self.factors) / max(len(self), 1)
-        return int(per + nf * (2 * 8 + (7 + 36) * 8 + 8))
+        return int(self.nbytes() / max(len(self), 1))
 
     def nbytes(self) -> int:
         n = len(self)
-        arrays = sum(a[:n].nbytes for a in (self._T, self._disps, self._conf, self._images))
-        return int(arrays + len(self.factors) * (2 * 8 + (7 + 36) * 8 + 8))
+        arrays = sum(a[:n].nbytes for a in (self._T, self._disps, self._conf, self._images)) + 8 * n  # + keys
+        return int(arrays + len(self.factors) * (2 * 8 + (7 + 36) * 8 + 8) + sum(f.nbytes for f in self.features))
 
     def _grow(self) -> None:
         cap = 2 * self._T.shape[0]
@@ -85,8 +85,11 @@ class KeyframeStore:
             b[: a.shape[0]] = a
             setattr(self, name, b)
 
-    def add(self, r: dict) -> None:
-        """A retired-keyframe record (``Retired`` fields as numpy, emission gauge included)."""
+    def add(self, r: dict, features=None) -> None:
+        """A retired-keyframe record (``Retired`` fields as numpy, emission gauge included) and,
+        with retrieval, its ``retrieval.Features`` (for every entry or for none)."""
+        if (features is None) != (not self.features) and len(self):
+            raise ValueError("KeyframeStore.add: features must be given for every entry or for none")
         s, R, t = G.relative_correction(self.world, (float(r["gauge_scale"]), r["gauge_R"], r["gauge_t"]))
         key = int(r["key"])
         if key in self.index:
@@ -100,6 +103,8 @@ class KeyframeStore:
         self._images[k] = np.asarray(r["images"], np.uint8)
         self.keys.append(key)
         self.index[key] = k
+        if features is not None:
+            self.features.append(features)
         D = np.diag([s, s, s, 1.0, 1.0, 1.0])
         valid = np.atleast_1d(np.asarray(r["rel_valid"]))
         for k in np.flatnonzero(valid):

@@ -154,7 +154,8 @@ def print_summary(result, paths, gt=None) -> None:
     if b:
         rej = ", ".join(f"{k} {v}" for k, v in sorted(b["loops_rejected"].items())) or "none"
         bt = b["timing_s"]
-        print(f"backend: {b['loops_accepted']} loops accepted of {b['loop_candidates']} candidates (rejected: {rej}); "
+        by = ", ".join(f"{k} {v}" for k, v in b.get("loops_accepted_by_detector", {}).items())
+        print(f"backend: {b['loops_accepted']} loops accepted ({by}) of {b['loop_candidates']} candidates (rejected: {rej}); "
               f"{b['ba_calls']} semi-pose-graph BAs over up to {b['keyframes_stored']} keyframes; seconds: "
               + ", ".join(f"{k} {v:.1f}" for k, v in bt.items())
               + f"; store {b['store_bytes_per_keyframe'] / 1024:.0f} KiB per keyframe")

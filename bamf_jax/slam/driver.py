@@ -625,7 +625,7 @@ def run(seq: Sequence, cfg: SlamConfig, flow: str = "classical", weights: str | 
     if backend is not None:
         from bamf_jax.backend import Backend
 
-        bk = Backend(backend, model, prep, inertial=model.vio)
+        bk = Backend(backend, prep.rig, model.dims.C, prep.cfg.stride, model.dims.N, inertial=model.vio)
     bar = Progress(F, progress, every=1)
     t_start = time.perf_counter()
     state = None
@@ -832,11 +832,12 @@ def write_outputs(result: RunResult, out: str | Path) -> dict[str, Path]:
 def write_loops(path: Path, result: RunResult) -> None:
     """``loops.txt``: one accepted loop per line: the stamps (ns) of its older and newer
     keyframe, the induced flow at detection, the median residual after refinement (grid px),
-    the χ² value, the confident correspondences, the detector."""
+    the χ² value, the confident correspondences, the detector (frame_distance or appearance)
+    and the normalised bag-of-words score (appearance loops; nan otherwise)."""
     from bamf_jax.io._atomic import write_text_atomic
 
-    lines = ["# t_a_ns t_b_ns distance_px median_residual_px d2 correspondences detector"]
+    lines = ["# t_a_ns t_b_ns distance_px median_residual_px d2 correspondences detector score"]
     for lp in result.loops:
         lines.append(f"{lp['t_a_ns']} {lp['t_b_ns']} {lp['distance_px']:.3f} {lp['median_residual_px']:.4f} "
-                     f"{lp['d2']:.3f} {lp['correspondences']} {lp['detector']}")
+                     f"{lp['d2']:.3f} {lp['correspondences']} {lp['detector']} {lp.get('score', float('nan')):.3f}")
     write_text_atomic(path, "\n".join(lines) + "\n")

@@ -40,7 +40,8 @@ def test_slam_run_closes_loops_and_reports_them(runs, syn, tmp_path):
     assert b["loops_accepted"] + sum(b["loops_rejected"].values()) == b["loop_candidates"]
     assert b["ba_calls"] >= 2 and b["ba_calls_detail"][-1]["kind"] == "final"
     assert all(c["status"] == 0 and c["cost_after"] <= c["cost_before"] * (1 + 1e-3) for c in b["ba_calls_detail"])
-    assert set(b["timing_s"]) == {"loop_search", "loop_edges", "verification", "semi_pose_graph_ba", "final_ba"}
+    assert set(b["timing_s"]) == {"loop_search", "retrieval", "loop_edges", "verification", "semi_pose_graph_ba",
+                                  "final_ba"}
     for lp in slam.loops:  # loops join keyframes more than the buffer apart, with confident flow
         ia, ib = (int(np.searchsorted(syn.frame_ts_ns, lp[k])) for k in ("t_a_ns", "t_b_ns"))
         assert syn.frame_ts_ns[ia] == lp["t_a_ns"] and ib > ia
@@ -53,7 +54,7 @@ def test_slam_run_closes_loops_and_reports_them(runs, syn, tmp_path):
     assert e_slam < max(1.5 * e_odo, 0.01), (e_slam, e_odo)
     paths = bamf_jax.slam.write_outputs(slam, tmp_path)
     rows = [ln.split() for ln in paths["loops.txt"].read_text().splitlines() if not ln.startswith("#")]
-    assert len(rows) == len(slam.loops) and all(r[-1] == "frame_distance" for r in rows)
+    assert len(rows) == len(slam.loops) and all(r[-2] in ("frame_distance", "appearance") for r in rows)
     assert len(read_tum(paths["trajectory.txt"])) == len(syn.frame_ts_ns)
     assert "loops.txt" not in bamf_jax.slam.write_outputs(odo, tmp_path / "odo")
 
