@@ -129,6 +129,11 @@ def main() -> None:
                     help="tumvi: stereo rig on --traj; hilti: the 4-camera Hilti 2022 rig on the dense exp06 "
                          "trajectory (returns to its start), with the Hilti score")
     ap.add_argument("--traj", default="room1", help="TUM-VI room trajectory (room1..room6)")
+    ap.add_argument("--motion", default=None, choices=("figure8", "circle"),
+                    help="instead of --traj: a parametric motion in a room (any duration; revisits throughout)")
+    ap.add_argument("--lazy", action="store_true",
+                    help="render frames on demand instead of holding the whole sequence in memory (for peak-RSS "
+                         "comparisons across durations)")
     ap.add_argument("--offset", type=float, default=10.0, help="seconds into the trajectory")
     ap.add_argument("--duration", type=float, default=120.0)
     ap.add_argument("--size", type=int, default=128)
@@ -154,10 +159,15 @@ def main() -> None:
         args.traj = "exp06"
         syn = synthesize(SimConfig(rig="hilti2022_4cam", size=(args.size, args.size * 3 // 4), trajectory=str(HILTI_DENSE),
                                    trajectory_offset_s=args.offset, duration_s=args.duration, seed=args.seed))
+    elif args.motion is not None:
+        args.traj, args.offset = args.motion, 0.0
+        syn = synthesize(SimConfig(rig="tumvi", size=(args.size, args.size), motion=args.motion,
+                                   duration_s=args.duration, seed=args.seed), render=not args.lazy)
     else:
         gt = REAL / "tumvi" / "groundtruth" / f"dataset-{args.traj}_512_16.csv"
         syn = synthesize(SimConfig(rig="tumvi", size=(args.size, args.size), trajectory=str(gt),
-                                   trajectory_offset_s=args.offset, duration_s=args.duration, seed=args.seed))
+                                   trajectory_offset_s=args.offset, duration_s=args.duration, seed=args.seed),
+                         render=not args.lazy)
     path = float(np.sum(np.linalg.norm(np.diff(syn.frame_ground_truth.wxyz_xyz[:, 4:], axis=0), axis=1)))
     rows = []
     log = ROOT / "benchmarks" / "logs" / "issue13" / "bench_slam.jsonl"
@@ -165,7 +175,7 @@ def main() -> None:
     for m in modes:
         r = run_mode(syn, m, args.size, args.progress, args.rig)
         r.update(traj=args.traj, offset_s=args.offset, duration_s=args.duration, size=args.size, seed=args.seed,
-                 path_m=path, date=time.strftime("%Y-%m-%d %H:%M"))
+                 path_m=path, lazy=args.lazy, date=time.strftime("%Y-%m-%d %H:%M"))
         rows.append(r)
         with open(log, "a") as f:
             f.write(json.dumps(r, default=float) + "\n")
