@@ -57,6 +57,7 @@ def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi") -> d
     from bamf_jax.slam import run
 
     front, slam = MODES[mode]
+    t0 = int(syn.frame_ts_ns[0])
     if rig == "hilti":  # the simulator's 4-camera rig: cam0, cam1, cam3, cam4 (upward camera dropped)
         cfg = SlamConfig.hilti2022(image_size=(size, size * 3 // 4), cameras=None, mode=front)
     else:
@@ -76,6 +77,9 @@ def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi") -> d
         out.update(loops=b["loops_accepted"], candidates=b["loop_candidates"], rejected=b["loops_rejected"],
                    backend_s=b["timing_s"], ba_calls=b["ba_calls"], store_bytes_per_kf=b["store_bytes_per_keyframe"],
                    store_peak_mb=b["store_peak_mb"], d2=[lp["d2"] for lp in res.loops],
+                   by_detector=b["loops_accepted_by_detector"], candidates_by=b["loop_candidates_by_detector"],
+                   loops_detail=[((lp["t_a_ns"] - t0) * 1e-9, (lp["t_b_ns"] - t0) * 1e-9, lp["detector"])
+                                 for lp in res.loops],
                    last_ba=b["ba_calls_detail"][-1] if b["ba_calls_detail"] else None)
     return out
 
@@ -129,8 +133,11 @@ def main() -> None:
                     help="tumvi: stereo rig on --traj; hilti: the 4-camera Hilti 2022 rig on the dense exp06 "
                          "trajectory (returns to its start), with the Hilti score")
     ap.add_argument("--traj", default="room1", help="TUM-VI room trajectory (room1..room6)")
-    ap.add_argument("--motion", default=None, choices=("figure8", "circle"),
-                    help="instead of --traj: a parametric motion in a room (any duration; revisits throughout)")
+    ap.add_argument("--motion", default=None, choices=("figure8", "circle", "oneway"),
+                    help="instead of --traj: a parametric motion (figure8, circle: in a room, revisits throughout; "
+                         "oneway: along a corridor as long as the walk, no revisit)")
+    ap.add_argument("--blockage", default=None, metavar="T0,T1",
+                    help="every camera black from T0 to T1 seconds into the sequence (the IMU bridges it in VIO)")
     ap.add_argument("--lazy", action="store_true",
                     help="render frames on demand instead of holding the whole sequence in memory (for peak-RSS "
                          "comparisons across durations)")
@@ -155,19 +162,24 @@ def main() -> None:
     from bamf_jax.sim import SimConfig, synthesize
 
     enable_compilation_cache()
+    extra = {}
+    if args.blockage:
+        b0, b1 = (float(x) for x in args.blockage.split(","))
+        cams = 4 if args.rig == "hilti" else 2
+        extra["blockage"] = tuple((c, b0, b1) for c in range(cams))
     if args.rig == "hilti":
         args.traj = "exp06"
         syn = synthesize(SimConfig(rig="hilti2022_4cam", size=(args.size, args.size * 3 // 4), trajectory=str(HILTI_DENSE),
-                                   trajectory_offset_s=args.offset, duration_s=args.duration, seed=args.seed))
+                                   trajectory_offset_s=args.offset, duration_s=args.duration, seed=args.seed, **extra))
     elif args.motion is not None:
         args.traj, args.offset = args.motion, 0.0
         syn = synthesize(SimConfig(rig="tumvi", size=(args.size, args.size), motion=args.motion,
-                                   duration_s=args.duration, seed=args.seed), render=not args.lazy)
+                                   duration_s=args.duration, seed=args.seed, **extra), render=not args.lazy)
     else:
         gt = REAL / "tumvi" / "groundtruth" / f"dataset-{args.traj}_512_16.csv"
         syn = synthesize(SimConfig(rig="tumvi", size=(args.size, args.size), trajectory=str(gt),
-                                   trajectory_offset_s=args.offset, duration_s=args.duration, seed=args.seed),
-                         render=not args.lazy)
+                                   trajectory_offset_s=args.offset, duration_s=args.duration, seed=args.seed,
+                                   **extra), render=not args.lazy)
     path = float(np.sum(np.linalg.norm(np.diff(syn.frame_ground_truth.wxyz_xyz[:, 4:], axis=0), axis=1)))
     rows = []
     log = ROOT / "benchmarks" / "logs" / "issue13" / "bench_slam.jsonl"
@@ -175,7 +187,7 @@ def main() -> None:
     for m in modes:
         r = run_mode(syn, m, args.size, args.progress, args.rig)
         r.update(traj=args.traj, offset_s=args.offset, duration_s=args.duration, size=args.size, seed=args.seed,
-                 path_m=path, lazy=args.lazy, date=time.strftime("%Y-%m-%d %H:%M"))
+                 path_m=path, lazy=args.lazy, blockage=args.blockage, date=time.strftime("%Y-%m-%d %H:%M"))
         rows.append(r)
         with open(log, "a") as f:
             f.write(json.dumps(r, default=float) + "\n")

@@ -25,13 +25,13 @@ def frontend_mode(mode: str) -> str:
     return {"slam": "vio", "vo-slam": "vo"}.get(mode, mode)
 
 
-def backend_config(mode: str):
+def backend_config(mode: str, retrieval: bool = True):
     """The loop-closing backend's settings for the SLAM modes, else None (odometry)."""
     if mode not in ("slam", "vo-slam"):
         return None
     from bamf_jax.backend import BackendConfig
 
-    return BackendConfig()
+    return BackendConfig(retrieval=retrieval)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,6 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="odometry: visual only (vo, needs no IMU files) or visual-inertial (vio, default); "
                              "SLAM: the same frontends plus the loop-closing backend (slam = VIO + backend, "
                              "the paper's system; vo-slam = VO + backend)")
+    parser.add_argument("--no-retrieval", action="store_true",
+                        help="SLAM modes: loops by frame distance only (no ORB bag-of-words appearance retrieval)")
     parser.add_argument("--flow", choices=("classical", "rft", "oracle"), default="classical",
                         help="correspondences: DIS optical flow (default, no weights), the RFT network "
                              "(--weights), or synthetic ground truth (oracle; sequences from `bamf synth`)")
@@ -191,7 +193,8 @@ def run(args: argparse.Namespace) -> int:
     with StopFlag("bamf run") as stop:
         try:
             result = run_slam(seq, cfg, flow=args.flow, weights=args.weights, progress=not args.no_progress,
-                              max_frames=args.max_frames, stop=stop, backend=backend_config(args.mode))
+                              max_frames=args.max_frames, stop=stop,
+                              backend=backend_config(args.mode, not args.no_retrieval))
         except ValueError as e:
             return fail(str(e))
         try:

@@ -7,7 +7,7 @@ import argparse
 HELP = "Write a synthetic multi-fisheye visual-inertial sequence with exact ground truth"
 
 _RIGS = ("tumvi", "hilti2022", "hilti2022_4cam")
-_MOTIONS = ("figure8", "circle", "forward", "static")  # = bamf_jax.sim.MOTIONS (no JAX import here)
+_MOTIONS = ("figure8", "circle", "forward", "oneway", "static")  # = bamf_jax.sim.MOTIONS (no JAX import here)
 _WORLDS = ("auto", "room", "corridor", "floor", "stairs")
 
 

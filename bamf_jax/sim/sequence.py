@@ -46,7 +46,7 @@ class SimConfig:
     """Rendered image size (width, height); None = the calibration's size. Intrinsics are
     rescaled with ``Rig.resized`` and the written calibration is that of the rendered size."""
     motion: str = "figure8"
-    """Parametric motion when ``trajectory`` is None: figure8, circle, forward, static."""
+    """Parametric motion when ``trajectory`` is None: figure8, circle, forward, oneway, static."""
     trajectory: str | None = None
     """A ground-truth file (TUM-VI mocap csv, EuRoC state csv, Hilti/TUM txt) to follow."""
     trajectory_offset_s: float = 0.0
@@ -57,7 +57,8 @@ class SimConfig:
     seed: int = 0
     """Seeds the world (texture, clutter), the motion's phases and the IMU noise."""
     world: str = "auto"
-    """auto (a room around the trajectory; the corridor for motion 'forward'), room, corridor,
+    """auto (a room around the trajectory; the corridor for motions 'forward' and 'oneway'; a
+    one-way corridor is as long as the walk), room, corridor,
     floor (a 2x2 multi-room floor), stairs."""
     clutter: int = 8
     """Boxes (furniture, pillars, shelves) placed in rooms, kept clear of the trajectory."""
@@ -359,13 +360,14 @@ def _world_and_motion(cfg: SimConfig, R_b_c0: np.ndarray, warnings: Warnings, fr
     R_v_b = mount_rotation(R_b_c0)
     kind = cfg.world
     if kind == "auto":
-        kind = "corridor" if cfg.motion == "forward" else "room"
+        kind = "corridor" if cfg.motion in ("forward", "oneway") else "room"
     if kind == "room":
         size = np.array([6.0, 5.0, 3.0])
         centre, extent = size / 2 * [1, 1, 0] + [0, 0, 1.4], size / 2 - [1.3, 1.3, 0.0]
     elif kind == "corridor":
-        size = np.array([20.0, 2.2, 2.8])
-        centre, extent = np.array([10.0, 1.1, 1.4]), np.array([8.0, 0.4, 1.0])
+        length = 20.0 if cfg.motion != "oneway" else max(20.0, cfg.speed * cfg.duration_s / 0.9 + 4.0)
+        size = np.array([length, 2.2, 2.8])
+        centre, extent = np.array([length / 2, 1.1, 1.4]), np.array([length / 2 - 2.0, 0.4, 1.0])
     elif kind == "floor":
         size = np.array([5.0, 4.0, 2.8])  # one room of the 2x2 floor
         centre, extent = np.array([2.5, 2.0, 1.4]), np.array([1.3, 0.9, 1.0])
@@ -378,7 +380,7 @@ def _world_and_motion(cfg: SimConfig, R_b_c0: np.ndarray, warnings: Warnings, fr
     if kind == "room":
         w = worlds.room(size, clutter=cfg.clutter, keep_clear=p, low_texture=cfg.low_texture, **common)
     elif kind == "corridor":
-        w = worlds.corridor(*size, low_texture=cfg.low_texture, **common)
+        w = worlds.corridor(*size, pillars=max(6, int(size[0] / 3.3)), low_texture=cfg.low_texture, **common)
     elif kind == "floor":
         w = worlds.floor_plan(2, 2, (5.0, 4.0), 2.8, clutter_per_room=max(cfg.clutter // 4, 1), keep_clear=p,
                               low_texture=cfg.low_texture, **common)

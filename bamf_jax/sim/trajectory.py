@@ -188,7 +188,7 @@ def _yaw_pitch_roll(yaw, pitch, roll) -> np.ndarray:
     return Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], -1)).as_matrix()
 
 
-MOTIONS = ("figure8", "circle", "forward", "static")
+MOTIONS = ("figure8", "circle", "forward", "oneway", "static")
 
 
 def parametric_motion(name: str, centre, extent, *, R_v_b: np.ndarray, seed: int = 0, speed: float = 1.0):
@@ -201,6 +201,8 @@ def parametric_motion(name: str, centre, extent, *, R_v_b: np.ndarray, seed: int
       yaw/pitch/roll wobble and a small height bob (about 1 m/s at ``speed`` 1).
     * ``circle``: a circle looking outwards-forward with pitch wobble.
     * ``forward``: back-and-forth along x with smooth turns, a corridor walk.
+    * ``oneway``: along +x from one end of the box to the other at ``speed`` m/s, never
+      returning (a sequence without revisits), with a gentle sway and the usual wobble.
     * ``static``: at rest at the centre (IMU initialisation tests).
     """
     if name not in MOTIONS:
@@ -230,6 +232,11 @@ def parametric_motion(name: str, centre, extent, *, R_v_b: np.ndarray, seed: int
             s = w * t
             x, y = A * np.cos(s), Bm * np.sin(s)
             dx, dy = -A * np.sin(s), Bm * np.cos(s)
+        elif name == "oneway":
+            x = -A + speed * t
+            s = speed * t / max(A, 0.3)
+            y = 0.3 * Bm * np.sin(0.9 * s + ph[0])
+            dx, dy = np.ones_like(t), 0.0 * t
         else:  # forward: x = A sin(s), heading flips smoothly at the ends
             w = speed / max(A, 0.3)
             s = w * t

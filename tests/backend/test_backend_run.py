@@ -64,3 +64,20 @@ def test_cli_modes():
     assert backend_config("vio") is None and isinstance(backend_config("slam"), BackendConfig)
     with pytest.raises(ValueError, match="gate_prob"):
         BackendConfig(gate_prob=1.5)
+
+
+def test_no_loop_on_a_walk_without_revisits():
+    """A one-way corridor walk (pillars repeat along it): whatever the two detectors propose,
+    no loop is accepted."""
+    from bamf_jax.sim import SimConfig, synthesize
+
+    syn = synthesize(SimConfig(motion="oneway", duration_s=6.0, size=(128, 128), seed=3))
+    gt = syn.frame_ground_truth.wxyz_xyz[:, 4:]
+    assert np.ptp(gt[:, 0]) > 4.0 and np.all(np.diff(gt[:, 0]) > 0)  # it only moves on
+    res = bamf_jax.slam.run(syn.to_sequence(), tiny_cfg("vo"), flow="oracle", progress=False,
+                            backend=BackendConfig(every=4))
+    b = res.stats["backend"]
+    assert b["keyframes_stored"] >= 12
+    assert b["loop_candidates_by_detector"]["appearance"] > 0  # the pillars look alike: proposals come
+    assert b["loops_accepted"] == 0 and res.loops == []
+    assert sum(b["loops_rejected"].values()) == b["loop_candidates"]
