@@ -25,7 +25,10 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "real"
-MODES = {"vo": ("vo", False), "vio": ("vio", False), "vo-slam": ("vo", True), "slam": ("vio", True)}
+MODES = {"vo": ("vo", False), "vio": ("vio", False), "vo-slam": ("vo", True), "slam": ("vio", True),
+         "vo-slam-dist": ("vo", "distance"), "slam-dist": ("vio", "distance")}
+# *-dist: the backend with loops by frame distance only (no appearance retrieval), the backend
+# before retrieval was added, run beside the full one for the before/after ratio.
 
 
 HILTI_DENSE = REAL / "hilti2022" / "groundtruth_2022" / "exp_06_construction_upper_level_hard_2022-03-03-12-08-37_imu.txt"
@@ -63,7 +66,8 @@ def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi") -> d
     else:
         cfg = SlamConfig.tumvi(image_size=(size, size), mode=front)
     t = time.perf_counter()
-    res = run(syn.to_sequence(), cfg, flow="classical", progress=progress, backend=BackendConfig() if slam else None)
+    bcfg = None if not slam else BackendConfig(retrieval=slam != "distance")
+    res = run(syn.to_sequence(), cfg, flow="classical", progress=progress, backend=bcfg)
     wall = time.perf_counter() - t
     a = ate(res.trajectory, syn.frame_ground_truth, align_method="se3")
     k = ate(res.keyframes, syn.frame_ground_truth, align_method="se3")
@@ -203,7 +207,8 @@ def main() -> None:
         print(f"| {r['mode']} | {100 * r['ate_m']:.2f} cm | {100 * r['ate_kf_m']:.2f} cm | {100 * r['final_err_m']:.2f} cm | "
               f"{r['keyframes']} | {loops} | {bs:.1f} | {r['wall_s']:.0f} |{hs}")
     base = {r["mode"]: r for r in rows}
-    for odo, sl in (("vo", "vo-slam"), ("vio", "slam")):
+    for odo, sl in (("vo", "vo-slam"), ("vio", "slam"), ("vo", "vo-slam-dist"), ("vio", "slam-dist"),
+                    ("vo-slam-dist", "vo-slam"), ("slam-dist", "slam")):
         if odo in base and sl in base:
             print(f"{sl} / {odo} frame ATE: {base[sl]['ate_m'] / base[odo]['ate_m']:.2f}x, "
                   f"final error {base[sl]['final_err_m'] / max(base[odo]['final_err_m'], 1e-12):.2f}x")
