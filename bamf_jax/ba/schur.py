@@ -203,10 +203,13 @@ def solve_reduced_pcg(
     thousands of keyframes, where the dense (D × D) Cholesky is cubic). ``iters`` CG
     iterations at most, stopping (as data) once ‖r‖ ≤ tol‖g‖. -> (Δx, finite flag, pairs).
 
-    Blocks of size ``nb`` along the system index are the preconditioner's (keyframes); the
-    system size must be a multiple of ``nb`` (VO and pose graphs; not the VIO scale slot)."""
-    if dim % nb:
-        raise ValueError(f"solve_reduced_pcg: system size {dim} is not a multiple of the block size {nb}")
+    Blocks of size ``nb`` along the system index are the preconditioner's (keyframes: pose, or
+    pose + velocity + biases in VIO); a remainder (the VIO scale slot) is padded into one more
+    block whose padding entries are fixed."""
+    out_dim = dim
+    nblk = -(-dim // nb)
+    dim = nblk * nb
+    fixed = jnp.concatenate([fixed, jnp.ones((dim - out_dim,), bool)])
     parts = [(b.idx, b.idx, b.H) for b in blocks]
     g = jnp.zeros((dim,), dtype)
     diag_b = jnp.zeros((dim,), dtype)
@@ -232,7 +235,6 @@ def solve_reduced_pcg(
             y = y.at[r].add(jnp.einsum("fab,fb->fa", H, x[c]))
         return jnp.where(free, y, 0.0)
 
-    nblk = dim // nb
     P = jnp.zeros((nblk, nb, nb), dtype)
     for r, c, H in parts:
         rb, cb = r // nb, c // nb
@@ -270,7 +272,7 @@ def solve_reduced_pcg(
     x0 = jnp.zeros((dim,), dtype)
     x, *_ = jax.lax.fori_loop(0, iters, body, (x0, g, z, z, jnp.dot(g, z)))
     ok = jnp.all(jnp.isfinite(x))
-    return jnp.where(ok & free, x, 0.0), ok, n_pairs
+    return jnp.where(ok & free, x, 0.0)[:out_dim], ok, n_pairs
 
 
 def back_substitute(t: EdgeTerms, d: DepthTerms, dx: jax.Array, num_depth_cameras: int, nb: int) -> jax.Array:

@@ -58,7 +58,7 @@ class BAConfig:
     linear_solver: str = "cholesky"
     """The reduced system: "cholesky" (dense, exact; cubic in keyframes) or "pcg" (block-Jacobi
     preconditioned conjugate gradients on the factor blocks; linear per iteration, for large
-    pose graphs; VO / pose blocks only)."""
+    pose graphs; the preconditioner's blocks are the keyframes' pose, or pose + velocity + biases)."""
     cg_iters: int = 300
     """"pcg": conjugate-gradient iterations per Gauss-Newton step, at most."""
     cg_tol: float = 1e-6
@@ -73,8 +73,6 @@ class BAConfig:
             raise ValueError(f"BAConfig.robust={self.robust!r} must be 'huber' or 'cauchy'")
         if self.linear_solver not in ("cholesky", "pcg"):
             raise ValueError(f"BAConfig.linear_solver={self.linear_solver!r} must be 'cholesky' or 'pcg'")
-        if self.linear_solver == "pcg" and self.inertial:
-            raise ValueError("BAConfig: linear_solver='pcg' supports pose blocks only (inertial=False)")
         if self.pair_capacity is not None and self.pair_capacity < 1:
             raise ValueError(f"BAConfig.pair_capacity={self.pair_capacity!r} must be None or >= 1")
 

@@ -62,3 +62,38 @@ def test_imu_factors_recover_scale_and_velocity():
     assert int(stats.status) == 0, status_names(stats.status)
     np.testing.assert_allclose(np.asarray(out.T_w_b.translation()), np.asarray(T.translation()), atol=1e-3)
     np.testing.assert_allclose(np.asarray(out.v), np.asarray(v), atol=1e-3)
+
+
+def test_inertial_pcg_step_equals_dense_normal_equations():
+    """Block-Jacobi PCG with pose + velocity + bias blocks (and the scale slot padded into a
+    block of its own) takes the dense normal equations' step, scale free or fixed."""
+    from bamf_jax.ba import gn_step
+
+    with jax.enable_x64(True):
+        n, c, dt = 4, 2, 0.5
+        rig = scene.make_rig(c)
+        T = scene.poses(n, seed=5)
+        d = scene.true_disps(rig, T, c)
+        v = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, (n, 3)))
+        pims = [exact_preintegration(jaxlie.SE3(T.wxyz_xyz[k]), v[k], jaxlie.SE3(T.wxyz_xyz[k + 1]), v[k + 1], dt)
+                for k in range(n - 1)]
+        pim = jax.tree.map(lambda *x: jnp.stack(x), *pims)
+        fac = Factors(reproj=scene.edges_for(rig, T, d, scene.default_pairs(n, c)), imu=ImuFactors.create(
+            jnp.arange(n - 1), jnp.arange(1, n), pim))
+        cast = lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x  # noqa: E731
+        rig, fac = jax.tree.map(cast, (rig, fac))
+        for scale_fixed in (True, False):
+            st = BAState.create(T, d, v=v + 0.1, bias=jnp.full((n, 6), 0.01), pose_fixed=jnp.arange(n) == 0,
+                                scale=1.1, scale_fixed=scale_fixed)
+            st = jax.tree.map(cast, scene.perturb(st, seed=6, rot=0.01, trans=0.02, disp=0.05))
+            base = dict(iters=1, inertial=True, lm=1e-3, ep=1e-3, weight_scale=1.0)
+            s_d, _ = gn_step(rig, st, fac, BAConfig(**base), dense=True)
+            s_p, _ = gn_step(rig, st, fac, BAConfig(**base, linear_solver="pcg", cg_iters=400, cg_tol=1e-13))
+
+            def flat(s):
+                return np.concatenate([np.asarray(s.T_w_b.wxyz_xyz).ravel(), np.asarray(s.v).ravel(),
+                                       np.asarray(s.bias).ravel(), np.asarray(s.disps).ravel(), [float(s.scale)]])
+
+            step_d, step_p = flat(s_d) - flat(st), flat(s_p) - flat(st)
+            assert np.linalg.norm(step_d) > 1e-3
+            assert np.linalg.norm(step_p - step_d) <= 1e-6 * np.linalg.norm(step_d), scale_fixed
