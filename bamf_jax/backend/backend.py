@@ -64,14 +64,15 @@ def _yaw_only(R: np.ndarray) -> np.ndarray:
 
 
 class Backend:
-    def __init__(self, cfg: BackendConfig, rig, num_depth: int, stride: int, buffer: int, inertial: bool):
+    def __init__(self, cfg: BackendConfig, rig, num_depth: int, stride: int, buffer: int, inertial: bool,
+                 gravity: float = 9.81):
         """``rig``: the processing-size rig, depth cameras first (the frontend's ``prep.rig``);
         ``num_depth`` depth maps per keyframe at 1/``stride``; ``buffer`` the frontend's window
         (the default loop gap)."""
         from bamf_jax.flow.classical import ClassicalFlow
         from bamf_jax.slam.driver import lens_masks
 
-        self.cfg, self.inertial = cfg, inertial
+        self.cfg, self.inertial, self.gravity = cfg, inertial, gravity
         W, H = int(rig.width), int(rig.height)
         grid = rig.feature_grid(stride)
         self.rig = grid
@@ -90,6 +91,7 @@ class Backend:
         self.loops: list[Loop] = []
         self.rejected: dict[str, int] = {}
         self.candidates = 0
+        self.imu_bridged = 0  # chain links the gate took from the IMU (no relative-pose factor)
         self.candidates_by = {"frame_distance": 0, "appearance": 0}
         self.gate_d2: list[float] = []
         self.calls: list[dict] = []
@@ -276,16 +278,23 @@ class Backend:
             self.timing["verification"] += time.perf_counter() - t0
 
     def _chain(self, a: int, b: int):
-        """The odometry factors linking store entries a..b consecutively, or None if a link is
+        """The odometry factors linking store entries a..b consecutively (in VIO a missing one
+        is bridged by the IMU interval between the two keyframes), or None if a link is
         missing."""
-        by_pair = {(f.key_i, f.key_j): f for f in self.store.factors if f.kind == "odometry"}
-        keys = self.store.keys
+        st = self.store
+        by_pair = {(f.key_i, f.key_j): f for f in st.factors if f.kind == "odometry"}
+        keys = st.keys
         out = []
         for k in range(a, b):
             f = by_pair.get((keys[k], keys[k + 1]))
-            if f is None:
+            if f is not None:
+                out.append((f.T_ij, f.cov))
+                continue
+            m = st.imu[k] if self.inertial else None
+            if m is None or m[1] != keys[k + 1]:
                 return None
-            out.append((f.T_ij, f.cov))
+            out.append(L.imu_relative_pose(st.T_w_b[k], st.v[k], m[0], self.gravity, *self.cfg.imu_bridge_sigmas))
+            self.imu_bridged += 1
         return out
 
     # ------------------------------------------------------------------ optimisation
@@ -319,14 +328,19 @@ class Backend:
         st = self.store
         t0 = time.perf_counter()
         rel, loop_edges = self._problem()
+        links = st.imu_links() if (self.inertial and self.cfg.imu_factors) else []
+        imu = dict(links=links, v=st.v, bias=st.bias, gravity=self.gravity) if links else None
         res = optimize(self.rig, st.T_w_b, st.disps, rel, loop_edges, iters,
-                       self.cfg.gravity_information if self.inertial else None, linear_solver=self.cfg.linear_solver)
+                       self.cfg.gravity_information if self.inertial else None, linear_solver=self.cfg.linear_solver,
+                       imu=imu)
         dt = time.perf_counter() - t0
         if res["status"] == 0 and np.all(np.isfinite(res["T_w_b"])):
             st.set_poses(res["T_w_b"])
             st.disps[:] = res["disps"]
+            if imu is not None:
+                st.set_motion(res["v"], res["bias"])
         self.calls.append({"kind": kind, "keyframes": len(st), "relative_pose_factors": len(rel),
-                           "loop_edges": 0 if loop_edges is None else len(loop_edges["ii"]), "seconds": dt,
+                           "imu_factors": len(links), "loop_edges": 0 if loop_edges is None else len(loop_edges["ii"]), "seconds": dt,
                            "cost_before": float(res["cost"][0]), "cost_after": float(res["cost"][-1]),
                            "status": res["status"]})
         self.timing["final_ba" if kind == "final" else "semi_pose_graph_ba"] += dt
@@ -369,6 +383,7 @@ class Backend:
             "loop_candidates": self.candidates,
             "loop_candidates_by_detector": dict(self.candidates_by),
             "loops_accepted": len(self.loops),
+            "gate_links_bridged_by_imu": self.imu_bridged,
             "loops_accepted_by_detector": {k: sum(lp.detector == k for lp in self.loops) for k in self.candidates_by},
             "loops_rejected": dict(self.rejected),
             "gate_d2_uninflated": None if not self.gate_d2 else {

@@ -69,6 +69,13 @@ class BackendConfig:
     vocabulary: str | None = None
     """The ORB vocabulary file; None: the one shipped with the package (trained on synthetic
     images, ``python -m bamf_jax.backend.retrieval``)."""
+    imu_factors: bool = True
+    """VIO: the IMU preintegration factors between consecutive stored keyframes enter the
+    semi-pose-graph BA (velocities and biases free), as in the paper's VI backend."""
+    imu_bridge_sigmas: tuple[float, float, float] = (0.1, 0.05, 0.005)
+    """VIO: (velocity m/s, accelerometer bias m/s², gyroscope bias rad/s) standard deviations of
+    the state behind an IMU-predicted chain link in the χ² gate, where the frontend left no
+    relative-pose factor (a camera blackout: ``loops.imu_relative_pose``)."""
     gravity_information: float = 1e8
     """VIO: information (rad⁻²) of the prior holding each keyframe's roll and pitch (gravity is
     observable; a loop corrects yaw and position, as in a 4-DoF pose graph)."""

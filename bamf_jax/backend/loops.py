@@ -131,6 +131,29 @@ def chain_covariance(chain: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
     return cov
 
 
+def imu_relative_pose(T_i: np.ndarray, v_i: np.ndarray, pim, gravity: float, sigma_v: float, sigma_ba: float,
+                      sigma_bg: float) -> tuple[np.ndarray, np.ndarray]:
+    """T_ij (wxyz_xyz) predicted by the IMU from keyframe i's pose and velocity, and its
+    covariance in jaxlie's [v, ω] right perturbation: the preintegration's own (``cov_nav``,
+    [rot, pos, vel] in body i) plus what the state at i contributes over Δt (velocity σ_v·Δt,
+    accelerometer bias σ_ba·Δt²/2 on the position, gyroscope bias σ_bg·Δt on the rotation).
+    For a chain link where the frontend left no relative-pose factor (a camera blackout
+    bridged by the IMU: no keyframe shared edges across it)."""
+    from bamf_jax.slam.gauge import matrix_to_quat, quat_to_matrix
+
+    dt = float(np.asarray(pim.dt))
+    R_i = quat_to_matrix(np.asarray(T_i[:4], np.float64))
+    g = np.array([0.0, 0.0, -gravity])
+    R_ij = quat_to_matrix(np.asarray(pim.dR.wxyz, np.float64))
+    p_ij = R_i.T @ (np.asarray(v_i, np.float64) * dt + 0.5 * g * dt * dt) + np.asarray(pim.dp, np.float64)
+    S = np.asarray(pim.cov_nav, np.float64)
+    S_rr, S_pp, S_pr = S[0:3, 0:3], S[3:6, 3:6], S[3:6, 0:3]
+    S_pp = S_pp + ((sigma_v * dt) ** 2 + (0.5 * sigma_ba * dt * dt) ** 2) * np.eye(3)
+    S_rr = S_rr + (sigma_bg * dt) ** 2 * np.eye(3)
+    cov = np.block([[R_ij.T @ S_pp @ R_ij, R_ij.T @ S_pr], [S_pr.T @ R_ij, S_rr]])
+    return np.concatenate([matrix_to_quat(R_ij), p_ij]), 0.5 * (cov + cov.T)
+
+
 def chi2_quantile(prob: float, dof: int = 6) -> float:
     """The χ² quantile (Wilson–Hilferty; within 1% for dof = 6 above p = 0.9)."""
     from statistics import NormalDist

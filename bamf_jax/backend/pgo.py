@@ -9,7 +9,10 @@ edges (the others are held and cost nothing: their Schur terms are exactly zero)
   divided by the loop's σ̂², so that they are in the same statistical units as the
   relative-pose factors (whose information is H / σ̂²);
 * VIO: a prior on each keyframe's roll and pitch (information λ(I − u uᵀ) on the rotation,
-  u the gravity axis in the body frame), so a loop corrects yaw and position only.
+  u the gravity axis in the body frame), so a loop corrects yaw and position only; and the
+  IMU preintegration factors between consecutive stored keyframes that have them (after the
+  IMU initialisation), with every stored keyframe's velocity and biases free (the metric
+  scale is fixed: it is 1 after the initialisation).
 
 Gauge: the oldest stored keyframe's pose is fixed. One ``ba.solve`` call: the depths of the
 loop edges eliminated by the Schur complement, the reduced 6K × 6K system solved by
@@ -29,28 +32,33 @@ import jaxlie
 import numpy as np
 
 from bamf_jax.backend.loops import next_pow2
-from bamf_jax.ba import BAConfig, BAState, Factors, PosePriors, ReprojFactors, RelPoseFactors, solve
+from bamf_jax.ba import BAConfig, BAState, Factors, ImuFactors, PosePriors, ReprojFactors, RelPoseFactors, solve
 from bamf_jax.geometry import Rig
 from bamf_jax.slam.gauge import quat_to_matrix
 
 
 @functools.partial(jax.jit, static_argnames=("iters", "dense", "linear_solver"))
 def _solve(rig: Rig, T, disps, pose_fixed, disp_fixed, rel: RelPoseFactors, priors: PosePriors, edges: ReprojFactors,
-           iters: int, dense: bool = False, linear_solver: str = "pcg"):
-    cfg = BAConfig(iters=iters, lm=1e-5, ep=1e-6, linear_solver=linear_solver, cg_iters=500, cg_tol=1e-7)
-    st = BAState.create(jaxlie.SE3(T), disps, pose_fixed=pose_fixed, disp_fixed=disp_fixed)
-    out, stats = solve(rig, st, Factors(reproj=edges, relpose=rel, priors=priors), cfg, dense)
-    return out.T_w_b.wxyz_xyz, out.disps, stats.cost, stats.status
+           iters: int, dense: bool = False, linear_solver: str = "pcg", imu: ImuFactors | None = None, v=None,
+           bias=None, motion_fixed=None):
+    cfg = BAConfig(iters=iters, lm=1e-5, ep=1e-6, linear_solver=linear_solver, cg_iters=500, cg_tol=1e-7,
+                   inertial=imu is not None)
+    st = BAState.create(jaxlie.SE3(T), disps, v=v, bias=bias, pose_fixed=pose_fixed, disp_fixed=disp_fixed,
+                        motion_fixed=motion_fixed)
+    out, stats = solve(rig, st, Factors(reproj=edges, relpose=rel, priors=priors, imu=imu), cfg, dense)
+    return out.T_w_b.wxyz_xyz, out.disps, out.v, out.bias, stats.cost, stats.status
 
 
 def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edges: dict | None, iters: int,
-             gravity_information: float | None = None, dense: bool = False, linear_solver: str = "pcg") -> dict:
+             gravity_information: float | None = None, dense: bool = False, linear_solver: str = "pcg",
+             imu: dict | None = None) -> dict:
     """The semi-pose-graph BA of K keyframes.
 
     ``T_w_b`` (K, 7); ``disps`` (K, C, h, w); ``rel``: (i, j, T_ij (7,), Σ (6, 6)) with store
     indices; ``loop_edges``: dict(ii, jj, ca, cb, target, weight) with store indices (or None);
-    ``gravity_information``: VIO roll/pitch prior (None in VO). Returns dict(T_w_b, disps,
-    cost (iters + 1,), status)."""
+    ``gravity_information``: VIO roll/pitch prior (None in VO); ``imu``: dict(links [(i, j,
+    Preintegrated)], v (K, 3), bias (K, 6), gravity m/s²) for IMU factors (None: none). Returns
+    dict(T_w_b, disps, v, bias, cost (iters + 1,), status)."""
     K = T_w_b.shape[0]
     Kc = next_pow2(K, 64)
     T = np.zeros((Kc, 7), np.float32)
@@ -97,8 +105,29 @@ def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edg
                                      np.zeros(8, np.int32), np.zeros((8, h, w, 2), np.float32),
                                      np.zeros((8, h, w, 2), np.float32), np.zeros(8, bool))
     rel_f = RelPoseFactors.create(ri, rj, jaxlie.SE3(jnp.asarray(rT)), jnp.asarray(rinfo), rvalid)
-    T_out, D_out, cost, status = jax.device_get(_solve(rig, jnp.asarray(T), jnp.asarray(D), jnp.asarray(pose_fixed),
-                                                       jnp.asarray(disp_fixed), rel_f, priors, edges, iters=iters,
-                                                       dense=dense, linear_solver=linear_solver))
+    inertial = {}
+    if imu is not None and imu["links"]:
+        links = imu["links"]
+        M = next_pow2(len(links), 64)
+        pims = [p for _, _, p in links] + [links[0][2]] * (M - len(links))
+        pim = jax.tree.map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])), *pims)
+        pim = jax.tree.map(lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x, pim)
+        ii = np.zeros((M,), np.int32)
+        jj = np.zeros((M,), np.int32)
+        ii[: len(links)] = [i for i, _, _ in links]
+        jj[: len(links)] = [j for _, j, _ in links]
+        v = np.zeros((Kc, 3), np.float32)
+        v[:K] = imu["v"]
+        b = np.zeros((Kc, 6), np.float32)
+        b[:K] = imu["bias"]
+        motion_fixed = np.ones((Kc,), bool)  # free where an IMU factor constrains them (the oldest
+        motion_fixed[ii[: len(links)]] = False  # keyframe's too: only its pose is the gauge)
+        motion_fixed[jj[: len(links)]] = False
+        inertial = dict(imu=ImuFactors.create(ii, jj, pim, np.arange(M) < len(links), (0.0, 0.0, -float(imu["gravity"]))),
+                        v=jnp.asarray(v), bias=jnp.asarray(b), motion_fixed=jnp.asarray(motion_fixed))
+    T_out, D_out, v_out, b_out, cost, status = jax.device_get(_solve(
+        rig, jnp.asarray(T), jnp.asarray(D), jnp.asarray(pose_fixed), jnp.asarray(disp_fixed), rel_f, priors, edges,
+        iters=iters, dense=dense, linear_solver=linear_solver, **inertial))
     return dict(T_w_b=np.asarray(T_out[:K], np.float64), disps=np.asarray(D_out[:K], np.float32),
+                v=np.asarray(v_out[:K], np.float64), bias=np.asarray(b_out[:K], np.float64),
                 cost=np.asarray(cost), status=int(status))

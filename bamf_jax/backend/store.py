@@ -24,6 +24,12 @@ import numpy as np
 from bamf_jax.slam import gauge as G
 
 
+def _leaves(tree):
+    import jax
+
+    return jax.tree.leaves(tree)
+
+
 @dataclasses.dataclass
 class RelFactor:
     """T_ij (body j in body i, wxyz_xyz; metric in the store's world) and its covariance in
@@ -43,11 +49,15 @@ class KeyframeStore:
         self.keys: list[int] = []
         self.index: dict[int, int] = {}
         self._T = np.zeros((capacity, 7))
+        self._v = np.zeros((capacity, 3))
+        self._bias = np.zeros((capacity, 6))
         self._disps = np.zeros((capacity, C, h, w), np.float32)
         self._conf = np.zeros((capacity, C, h, w), np.float16)
         self._images = np.zeros((capacity, cams, H, W), np.uint8)
         self.factors: list[RelFactor] = []
         self.features: list = []  # retrieval.Features per entry (empty without retrieval)
+        # IMU to the successor: (Preintegrated with numpy leaves, key_j) per entry, or None
+        self.imu: list = []
         self.world = (1.0, np.array([1.0, 0, 0, 0]), np.zeros(3))
 
     def __len__(self) -> int:
@@ -56,6 +66,14 @@ class KeyframeStore:
     @property
     def T_w_b(self) -> np.ndarray:
         return self._T[: len(self)]
+
+    @property
+    def v(self) -> np.ndarray:
+        return self._v[: len(self)]
+
+    @property
+    def bias(self) -> np.ndarray:
+        return self._bias[: len(self)]
 
     @property
     def disps(self) -> np.ndarray:
@@ -74,12 +92,14 @@ class KeyframeStore:
 
     def nbytes(self) -> int:
         n = len(self)
-        arrays = sum(a[:n].nbytes for a in (self._T, self._disps, self._conf, self._images)) + 8 * n  # + keys
+        arrays = sum(a[:n].nbytes for a in (self._T, self._v, self._bias, self._disps, self._conf, self._images))
+        arrays += 8 * n  # keys
+        arrays += sum(sum(np.asarray(x).nbytes for x in _leaves(m[0])) for m in self.imu if m is not None)
         return int(arrays + len(self.factors) * (2 * 8 + (7 + 36) * 8 + 8) + sum(f.nbytes for f in self.features))
 
     def _grow(self) -> None:
         cap = 2 * self._T.shape[0]
-        for name in ("_T", "_disps", "_conf", "_images"):
+        for name in ("_T", "_v", "_bias", "_disps", "_conf", "_images"):
             a = getattr(self, name)
             b = np.zeros((cap,) + a.shape[1:], a.dtype)
             b[: a.shape[0]] = a
@@ -98,6 +118,10 @@ class KeyframeStore:
             self._grow()
         k = len(self)
         self._T[k] = G.correct_pose(np.asarray(r["T_w_b"], np.float64), s, R, t)
+        self._v[k] = s * R @ np.asarray(r.get("v", np.zeros(3)), np.float64)
+        self._bias[k] = np.asarray(r.get("bias", np.zeros(6)), np.float64)
+        ok = bool(np.asarray(r.get("pim_valid", False)))
+        self.imu.append((r["pim"], int(r["pim_key_j"])) if ok else None)
         self._disps[k] = np.asarray(r["disps"], np.float32) / s
         self._conf[k] = np.asarray(r["conf"], np.float16)
         self._images[k] = np.asarray(r["images"], np.uint8)
@@ -123,6 +147,7 @@ class KeyframeStore:
         n = len(self)
         for k in range(n):
             self._T[k] = G.correct_pose(self._T[k], s, R, t)
+        self._v[:n] = s * self._v[:n] @ R.T
         self._disps[:n] /= s
         D = np.diag([s, s, s, 1.0, 1.0, 1.0])
         for f in self.factors:
@@ -133,6 +158,19 @@ class KeyframeStore:
 
     def set_poses(self, T: np.ndarray) -> None:
         self._T[: len(self)] = T
+
+    def set_motion(self, v: np.ndarray, bias: np.ndarray) -> None:
+        self._v[: len(self)] = v
+        self._bias[: len(self)] = bias
+
+    def imu_links(self) -> list[tuple[int, int, object]]:
+        """(i, j, Preintegrated) of every stored keyframe whose IMU interval reaches the next
+        stored keyframe (the backend's IMU factors; store indices)."""
+        out = []
+        for i, m in enumerate(self.imu):
+            if m is not None and m[1] in self.index:
+                out.append((i, self.index[m[1]], m[0]))
+        return out
 
     def set_world(self, world) -> None:
         self.world = world

@@ -438,7 +438,7 @@ class Records:
                                   bool(outs.imu_predicted[k]), delta))
             r = jax.tree.map(lambda x: x[k], outs.retired)
             if r.valid:
-                self.retired.append({f: np.asarray(getattr(r, f)) for f in r.__dataclass_fields__})
+                self.retired.append({f: jax.tree.map(np.asarray, getattr(r, f)) for f in r.__dataclass_fields__})
             if outs.cull_valid[k]:
                 self._cull(int(outs.cull_key[k]), int(outs.cull_ref[k]), np.asarray(outs.cull_T_ref_m[k], np.float64), g,
                            np.asarray(outs.cull_delta[k], np.float64) if outs.cull_delta_valid[k] else None)
@@ -490,8 +490,12 @@ class Records:
         live_keys = {int(k) for k in st.key[:n]}
         for p in range(n):
             rel_ok = np.array([bool(v) and int(kj) in live_keys for v, kj in zip(st.rel_valid[p], st.rel_key_j[p])])
+            nxt = min(p + 1, st.key.shape[0] - 1)
             self.retired.append({
-                "valid": True, "key": st.key[p], "T_w_b": st.T_w_b[p], "disps": st.disps[p], "conf": st.conf[p],
+                "valid": True, "key": st.key[p], "T_w_b": st.T_w_b[p], "v": st.v[p], "bias": st.bias[p],
+                "pim": jax.tree.map(lambda x: np.asarray(x[nxt]), st.pim),
+                "pim_valid": bool(st.pim_valid[nxt] and st.inertial and p + 1 < n), "pim_key_j": st.key[nxt],
+                "disps": st.disps[p], "conf": st.conf[p],
                 "colors": None, "images": st.images[p], "rel_valid": rel_ok, "rel_key_j": st.rel_key_j[p],
                 "rel_T": st.rel_T[p], "rel_cov": st.rel_cov[p], "rel_m": st.rel_m[p], "gauge_scale": G_final[0],
                 "gauge_R": G_final[1], "gauge_t": G_final[2],
@@ -625,7 +629,8 @@ def run(seq: Sequence, cfg: SlamConfig, flow: str = "classical", weights: str | 
     if backend is not None:
         from bamf_jax.backend import Backend
 
-        bk = Backend(backend, prep.rig, model.dims.C, prep.cfg.stride, model.dims.N, inertial=model.vio)
+        bk = Backend(backend, prep.rig, model.dims.C, prep.cfg.stride, model.dims.N, inertial=model.vio,
+                     gravity=model.cfg.gravity)
     bar = Progress(F, progress, every=1)
     t_start = time.perf_counter()
     state = None

@@ -195,6 +195,8 @@ def empty_retired(model: SlamModel, st: SlamState) -> Retired:
     d = model.dims
     return Retired(
         valid=jnp.zeros((), bool), key=jnp.full((), -1, jnp.int32), T_w_b=jnp.asarray(IDENTITY, fdt()),
+        v=jnp.zeros((3,), fdt()), bias=jnp.zeros((6,), fdt()), pim=jax.tree.map(lambda x: x[0], st.pim),
+        pim_valid=jnp.zeros((), bool), pim_key_j=jnp.full((), -1, jnp.int32),
         disps=jnp.zeros((d.C, d.h, d.w), fdt()), conf=jnp.zeros((d.C, d.h, d.w), fdt()),
         colors=jnp.zeros((d.C, d.h, d.w), jnp.uint8), images=jnp.zeros_like(st.images[0]), rel_valid=jnp.zeros((d.N - 1,), bool),
         rel_key_j=jnp.full((d.N - 1,), -1, jnp.int32), rel_T=jnp.tile(jnp.asarray(IDENTITY, fdt()), (d.N - 1, 1)),
@@ -219,7 +221,9 @@ def retire(model: SlamModel, st: SlamState) -> tuple[SlamState, Retired]:
     in_window = (st.key[None, :] == st.rel_key_j[0][:, None]) & (pos[None, :] >= 1) & (pos[None, :] < st.n)
     rel_ok = st.rel_valid[0] & jnp.any(in_window, axis=1)  # partners culled meanwhile are dropped
     out = Retired(
-        valid=jnp.ones((), bool), key=st.key[0], T_w_b=st.T_w_b[0], disps=st.disps[0], conf=st.conf[0],
+        valid=jnp.ones((), bool), key=st.key[0], T_w_b=st.T_w_b[0], v=st.v[0], bias=st.bias[0],
+        pim=jax.tree.map(lambda x: x[1], st.pim), pim_valid=st.pim_valid[1] & st.inertial & (st.n > 1),
+        pim_key_j=st.key[1], disps=st.disps[0], conf=st.conf[0],
         colors=colors(model, st.images[0]), images=st.images[0], rel_valid=rel_ok, rel_key_j=st.rel_key_j[0], rel_T=st.rel_T[0],
         rel_cov=st.rel_cov[0], rel_m=st.rel_m[0], gauge_scale=st.gauge_scale, gauge_R=st.gauge_R, gauge_t=st.gauge_t,
     )

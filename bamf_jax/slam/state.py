@@ -164,11 +164,19 @@ class Retired:
     in the world of the moment it left; ``gauge_*`` is that world's gauge, so the host moves it
     into the final world with ``gauge_final ∘ gauge_emit⁻¹`` (``gauge.correct_records``).
     ``images`` (cams, H, W) uint8: the keyframe's images at the processing size (the backend's
-    loop edges read them)."""
+    loop edges read them). ``v`` / ``bias``: its velocity and IMU biases; ``pim`` the IMU
+    preintegrated from it to its successor ``pim_key_j`` (metric, body frame: invariant under
+    the world's gauge), ``pim_valid`` only once the IMU is initialised (the backend's IMU
+    factors)."""
 
     valid: jax.Array
     key: jax.Array
     T_w_b: jax.Array
+    v: jax.Array
+    bias: jax.Array
+    pim: Preintegrated
+    pim_valid: jax.Array
+    pim_key_j: jax.Array
     disps: jax.Array
     conf: jax.Array
     colors: jax.Array

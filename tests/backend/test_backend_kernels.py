@@ -165,3 +165,53 @@ def test_store_moves_records_into_its_world():
     assert st.bytes_per_keyframe() > 16 * 24 and st.nbytes() < 2 * st.bytes_per_keyframe() + 1000
     with pytest.raises(ValueError, match="twice"):
         st.add(r1)
+
+
+def test_semi_pose_graph_imu_factors_bridge_a_gap():
+    """Exact synthetic ground truth: IMU samples of a C2 figure-eight (noise-free), preintegrated
+    between 12 keyframes; relative-pose factors on every link but one (a 0.5 s blackout). The
+    keyframes after the gap start 0.4 m and 0.2 rad off: without IMU factors the BA cannot move
+    them (the graph is disconnected), with them it puts every keyframe back on the truth."""
+    from bamf_jax.imu import ImuNoise, preintegrate
+    from bamf_jax.sim.imu import synthesize_imu
+    from bamf_jax.sim.rigs import load_rig
+    from bamf_jax.sim.trajectory import SplineTrajectory, parametric_motion
+
+    calib = load_rig("tumvi")
+    spline = SplineTrajectory.from_function(parametric_motion("figure8", (0, 0, 1.4), (2.0, 1.5, 1.0),
+                                                              R_v_b=np.eye(3)), 6.5, 0.1)
+    imu_ts = np.arange(0, int(6.2e9), int(5e6), dtype=np.int64)
+    syn = synthesize_imu(spline, imu_ts, 0, calib.imu, noise=False)
+    t_s = imu_ts * 1e-9
+    tk = np.arange(12) * 0.5
+    st = spline.evaluate(tk)
+    truth = np.stack([np.concatenate([G.matrix_to_quat(R), p]) for R, p in zip(st.R_w_b, st.p_w)])
+    noise = ImuNoise(*(jnp.asarray(getattr(calib.imu, k), jnp.float32) for k in (
+        "gyro_noise_density", "accel_noise_density", "gyro_random_walk", "accel_random_walk")))
+    links = []
+    for k in range(11):
+        sel = (t_s >= tk[k] - 0.01) & (t_s <= tk[k + 1] + 0.01)
+        pim = preintegrate(jnp.asarray(t_s[sel] - tk[k], jnp.float32), jnp.asarray(syn.measured.gyro[sel], jnp.float32),
+                           jnp.asarray(syn.measured.accel[sel], jnp.float32), jnp.ones(int(sel.sum()), bool), 0.0,
+                           float(tk[k + 1] - tk[k]), jnp.zeros(6), noise, rule="midpoint")
+        links.append((k, k + 1, jax.tree.map(np.asarray, pim)))
+    rel = [(k, k + 1, L._compose(L._inverse(truth[k]), truth[k + 1]), np.diag([1e-6] * 3 + [1e-6] * 3))
+           for k in range(11) if k != 5]
+    # the gate's IMU link across the gap: the true relative pose, covariance in [v, ω] order
+    T_56, cov = L.imu_relative_pose(truth[5], st.v_w[5], links[5][2], 9.81, 0.1, 0.05, 0.005)
+    e = L.log_se3(L._compose(L._inverse(L._compose(L._inverse(truth[5]), truth[6])), T_56))
+    assert np.linalg.norm(e[:3]) < 2e-3 and np.linalg.norm(e[3:]) < 1e-3, e
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+    np.testing.assert_allclose(np.diag(cov)[:3], (0.1 * 0.5) ** 2 + (0.5 * 0.05 * 0.25) ** 2, rtol=0.05)
+    np.testing.assert_allclose(np.diag(cov)[3:], (0.005 * 0.5) ** 2, rtol=0.2)
+    off = _exp([0.4, -0.3, 0.0, 0.0, 0.0, 0.2])
+    start = np.stack([truth[k] if k <= 5 else L._compose(off, truth[k]) for k in range(12)])
+    rig = scene.make_rig(1)
+    D = np.ones((12, 1, scene.H, scene.W), np.float32)
+    imu = dict(links=links, v=st.v_w, bias=np.zeros((12, 6)), gravity=9.81)
+    without = optimize(rig, start, D, rel, None, iters=6)
+    with_imu = optimize(rig, start, D, rel, None, iters=6, imu=imu)
+    err = lambda T: np.linalg.norm(T[:, 4:] - truth[:, 4:], axis=1)  # noqa: E731
+    assert err(without["T_w_b"])[6:].min() > 0.3  # nothing links them to the rest
+    assert with_imu["status"] == 0 and err(with_imu["T_w_b"]).max() < 0.01, err(with_imu["T_w_b"])
+    np.testing.assert_allclose(with_imu["v"], st.v_w, atol=0.02)
