@@ -2,8 +2,10 @@
 
 * ``store``: every keyframe that left the window, on the host, in one world.
 * ``loops``: loop candidates by frame distance, loop edges (DIS), verification and the χ² gate.
+* ``retrieval``: appearance retrieval (ORB bag of binary words, the shipped vocabulary in
+  ``data/``, PnP poses from ORB matches) for loops after drift.
 * ``pgo``: the semi-pose-graph BA (relative-pose factors + the loops' reprojection factors
-  with free depths), one ``ba.solve`` call.
+  with free depths + in VIO the IMU factors between stored keyframes), one ``ba.solve`` call.
 * ``backend``: the schedule between chunks of frames, and the window's correction through
   ``slam.gauge.apply_gauge``.
 

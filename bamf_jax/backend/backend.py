@@ -1,19 +1,27 @@
 """The loop-closing backend: between chunks of frames, on the host, around jitted kernels.
 
 ``Backend.after_chunk(records, state) -> state``: the keyframes that left the window in the
-chunk enter the store; for each, the loop search (frame distance under the current estimates)
-proposes up to ``max_candidates`` older keyframes; each candidate's loop edges (DIS flow,
-warm-started at the predicted reprojection, both directions, every depth camera) are verified
-(confident fraction, refined median residual, χ² gate). A keyframe whose frame-distance
-search found no loop asks the appearance retrieval (ORB bag of words): its best-scoring older
-keyframes get a relative pose from PnP on ORB matches, and the same dense edges and
-verification start from that pose instead of the current estimates; an accepted loop, or every ``every``
-keyframes, runs the semi-pose-graph BA; the frontend's window then moves rigidly with the
-correction of the newest stored keyframe (``slam.gauge.apply_gauge``), so tracking continues
-in the corrected world. ``finish`` adds the keyframes still in the window and runs the final
-global optimisation (the paper's last step).
+chunk enter the store (``add_keyframe``); for each, two detectors in turn:
 
-Rejected candidates are counted by reason (``stats["loops_rejected"]``), never used.
+1. frame distance under the current estimates (the paper): up to ``max_candidates`` older
+   keyframes, whose loop edges (DIS flow warm-started at the predicted reprojection, both
+   directions, every depth camera) are verified;
+2. if that found no loop, appearance retrieval (ORB bag of words, ``retrieval``): the
+   best-scoring older keyframes get a relative pose from PnP on ORB matches, and the same dense
+   edges and verification start from that pose instead of the current estimates, so loops are
+   found after drift the estimates cannot see.
+
+Verification, in order: the confident fraction, the refined median residual, and the χ² gate
+against the pose graph (the covariance composed along the chain of odometry factors; in VIO a
+link without a factor, a camera blackout, is bridged by the IMU's prediction). An accepted
+loop, or every ``every`` keyframes, runs the semi-pose-graph BA (``pgo``; with the IMU factors
+between stored keyframes in VIO); the frontend's window then moves rigidly with the correction
+of the newest stored keyframe (``slam.gauge.apply_gauge``), so tracking continues in the
+corrected world. ``finish`` adds the keyframes still in the window and runs the final global
+optimisation (the paper's last step).
+
+Rejected candidates are counted by reason (``stats["loops_rejected"]``; appearance ones
+prefixed ``appearance/``), never used.
 """
 
 from __future__ import annotations

@@ -7,7 +7,8 @@ store's world. When the frontend changes its world (IMU initialisation), :meth:`
 whole store with it; when the backend corrects the store, it moves the frontend by the same
 rigid correction (``apply_gauge``) and :meth:`set_world` records the new gauge.
 
-What one keyframe costs (``bytes_per_keyframe``): its pose (7 float64), the depth maps and
+What one keyframe costs (``bytes_per_keyframe``): its pose (7 float64), velocity and biases,
+the IMU interval to its successor (VIO, after the initialisation), the depth maps and
 confidences at 1/8 resolution (C × h × w, float32 and float16), the images at the processing
 size (cams × H × W uint8; loop edges compute flow on them) and its relative-pose factors
 (key pair, 7 + 36 float64), and with appearance retrieval its ORB features (camera, pixel,
