@@ -196,7 +196,8 @@ def main() -> None:
         with open(log, "a") as f:
             f.write(json.dumps(r, default=float) + "\n")
         print(json.dumps(r, default=float), file=sys.stderr, flush=True)
-    print(f"\n{args.traj} from {args.offset:g} s, {args.duration:g} s, {args.size}x{args.size}, seed {args.seed}, "
+    h = args.size * 3 // 4 if args.rig == "hilti" else args.size
+    print(f"\n{args.traj} from {args.offset:g} s, {args.duration:g} s, {args.size}x{h}, seed {args.seed}, "
           f"path {path:.1f} m")
     print("| mode | frame ATE | kf ATE | final err | keyframes | loops (cand.) | backend s | wall s |")
     print("|---|---|---|---|---|---|---|---|")
