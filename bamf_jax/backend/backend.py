@@ -336,7 +336,10 @@ class Backend:
         st = self.store
         t0 = time.perf_counter()
         rel, loop_edges = self._problem()
-        links = st.imu_links() if (self.inertial and self.cfg.imu_factors) else []
+        links = st.imu_links() if (self.inertial and self.cfg.imu_factors != "none") else []
+        if self.cfg.imu_factors == "gaps":
+            have = {(f.key_i, f.key_j) for f in st.factors if f.kind == "odometry"}
+            links = [(i, j, p) for i, j, p in links if (st.keys[i], st.keys[j]) not in have]
         imu = dict(links=links, v=st.v, bias=st.bias, gravity=self.gravity) if links else None
         res = optimize(self.rig, st.T_w_b, st.disps, rel, loop_edges, iters,
                        self.cfg.gravity_information if self.inertial else None, linear_solver=self.cfg.linear_solver,
@@ -348,7 +351,8 @@ class Backend:
             if imu is not None:
                 st.set_motion(res["v"], res["bias"])
         self.calls.append({"kind": kind, "keyframes": len(st), "relative_pose_factors": len(rel),
-                           "imu_factors": len(links), "loop_edges": 0 if loop_edges is None else len(loop_edges["ii"]), "seconds": dt,
+                           "imu_factors": len(links),
+                           "loop_edges": 0 if loop_edges is None else len(loop_edges["ii"]), "seconds": dt,
                            "cost_before": float(res["cost"][0]), "cost_after": float(res["cost"][-1]),
                            "status": res["status"]})
         self.timing["final_ba" if kind == "final" else "semi_pose_graph_ba"] += dt

@@ -69,9 +69,13 @@ class BackendConfig:
     vocabulary: str | None = None
     """The ORB vocabulary file; None: the one shipped with the package (trained on synthetic
     images, ``python -m bamf_jax.backend.retrieval``)."""
-    imu_factors: bool = True
-    """VIO: the IMU preintegration factors between consecutive stored keyframes enter the
-    semi-pose-graph BA (velocities and biases free), as in the paper's VI backend."""
+    imu_factors: str = "gaps"
+    """VIO: which IMU preintegration factors between consecutive stored keyframes enter the
+    semi-pose-graph BA (velocities and biases free): "all"; "gaps" (default: only on links the
+    frontend left without a relative-pose factor, a camera blackout, so the graph stays one
+    piece); "none". Measured: "all" moves the estimate away from the frontend's (8 s demo
+    0.40 → 0.69 cm ATE), because the relative-pose factors are overconfident (σ̂²H⁻¹, depths
+    held) and were fitted jointly with the same IMU data in the window."""
     imu_bridge_sigmas: tuple[float, float, float] = (0.1, 0.05, 0.005)
     """VIO: (velocity m/s, accelerometer bias m/s², gyroscope bias rad/s) standard deviations of
     the state behind an IMU-predicted chain link in the χ² gate, where the frontend left no
@@ -88,6 +92,8 @@ class BackendConfig:
             raise ValueError(f"BackendConfig.gate_prob={self.gate_prob!r} must be in (0, 1)")
         if not 0 <= self.min_confident <= 1 or not 0 < self.min_valid <= 1:
             raise ValueError("BackendConfig: min_confident and min_valid are fractions in [0, 1]")
+        if self.imu_factors not in ("all", "gaps", "none"):
+            raise ValueError(f"BackendConfig.imu_factors={self.imu_factors!r} must be 'all', 'gaps' or 'none'")
         if self.linear_solver not in ("pcg", "cholesky"):
             raise ValueError(f"BackendConfig.linear_solver={self.linear_solver!r} must be 'pcg' or 'cholesky'")
         for name in ("min_gap", "nms", "every", "min_interval"):
