@@ -340,7 +340,10 @@ class Backend:
         if self.cfg.imu_factors == "gaps":
             have = {(f.key_i, f.key_j) for f in st.factors if f.kind == "odometry"}
             links = [(i, j, p) for i, j, p in links if (st.keys[i], st.keys[j]) not in have]
-        imu = dict(links=links, v=st.v, bias=st.bias, gravity=self.gravity) if links else None
+        # "gaps": isolated factors, with the frontend's velocities and biases held (free, one
+        # factor could take a gap's whole position error into the two velocities)
+        imu = dict(links=links, v=st.v, bias=st.bias, gravity=self.gravity,
+                   hold_motion=self.cfg.imu_factors == "gaps") if links else None
         res = optimize(self.rig, st.T_w_b, st.disps, rel, loop_edges, iters,
                        self.cfg.gravity_information if self.inertial else None, linear_solver=self.cfg.linear_solver,
                        imu=imu)

@@ -71,9 +71,9 @@ class BackendConfig:
     images, ``python -m bamf_jax.backend.retrieval``)."""
     imu_factors: str = "gaps"
     """VIO: which IMU preintegration factors between consecutive stored keyframes enter the
-    semi-pose-graph BA (velocities and biases free): "all"; "gaps" (default: only on links the
+    semi-pose-graph BA: "all" (velocities and biases free); "gaps" (default: only on links the
     frontend left without a relative-pose factor, a camera blackout, so the graph stays one
-    piece); "none". Measured: "all" moves the estimate away from the frontend's (8 s demo
+    piece; velocities and biases held at the frontend's); "none". Measured: "all" moves the estimate away from the frontend's (8 s demo
     0.40 → 0.69 cm ATE), because the relative-pose factors are overconfident (σ̂²H⁻¹, depths
     held) and were fitted jointly with the same IMU data in the window."""
     imu_bridge_sigmas: tuple[float, float, float] = (0.1, 0.05, 0.005)

@@ -57,7 +57,9 @@ def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edg
     ``T_w_b`` (K, 7); ``disps`` (K, C, h, w); ``rel``: (i, j, T_ij (7,), Σ (6, 6)) with store
     indices; ``loop_edges``: dict(ii, jj, ca, cb, target, weight) with store indices (or None);
     ``gravity_information``: VIO roll/pitch prior (None in VO); ``imu``: dict(links [(i, j,
-    Preintegrated)], v (K, 3), bias (K, 6), gravity m/s²) for IMU factors (None: none). Returns
+    Preintegrated)], v (K, 3), bias (K, 6), gravity m/s², hold_motion: velocities and biases
+    held at ``v``/``bias``, so that isolated factors constrain the poses) for IMU factors
+    (None: none). Returns
     dict(T_w_b, disps, v, bias, cost (iters + 1,), status)."""
     K = T_w_b.shape[0]
     Kc = next_pow2(K, 64)
@@ -121,8 +123,9 @@ def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edg
         b = np.zeros((Kc, 6), np.float32)
         b[:K] = imu["bias"]
         motion_fixed = np.ones((Kc,), bool)  # free where an IMU factor constrains them (the oldest
-        motion_fixed[ii[: len(links)]] = False  # keyframe's too: only its pose is the gauge)
-        motion_fixed[jj[: len(links)]] = False
+        if not imu.get("hold_motion", False):  # keyframe's too: only its pose is the gauge)
+            motion_fixed[ii[: len(links)]] = False
+            motion_fixed[jj[: len(links)]] = False
         inertial = dict(imu=ImuFactors.create(ii, jj, pim, np.arange(M) < len(links), (0.0, 0.0, -float(imu["gravity"]))),
                         v=jnp.asarray(v), bias=jnp.asarray(b), motion_fixed=jnp.asarray(motion_fixed))
     T_out, D_out, v_out, b_out, cost, status = jax.device_get(_solve(

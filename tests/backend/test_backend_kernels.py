@@ -167,11 +167,10 @@ def test_store_moves_records_into_its_world():
         st.add(r1)
 
 
-def test_semi_pose_graph_imu_factors_bridge_a_gap():
+def _imu_gap_problem():
     """Exact synthetic ground truth: IMU samples of a C2 figure-eight (noise-free), preintegrated
-    between 12 keyframes; relative-pose factors on every link but one (a 0.5 s blackout). The
-    keyframes after the gap start 0.4 m and 0.2 rad off: without IMU factors the BA cannot move
-    them (the graph is disconnected), with them it puts every keyframe back on the truth."""
+    between 12 keyframes 0.5 s apart; relative-pose factors on every link but 5 -> 6 (a 0.5 s
+    blackout); the keyframes after the gap start 0.4 m and 0.2 rad off."""
     from bamf_jax.imu import ImuNoise, preintegrate
     from bamf_jax.sim.imu import synthesize_imu
     from bamf_jax.sim.rigs import load_rig
@@ -197,21 +196,58 @@ def test_semi_pose_graph_imu_factors_bridge_a_gap():
         links.append((k, k + 1, jax.tree.map(np.asarray, pim)))
     rel = [(k, k + 1, L._compose(L._inverse(truth[k]), truth[k + 1]), np.diag([1e-6] * 3 + [1e-6] * 3))
            for k in range(11) if k != 5]
+    off = _exp([0.4, -0.3, 0.0, 0.0, 0.0, 0.2])
+    start = np.stack([truth[k] if k <= 5 else L._compose(off, truth[k]) for k in range(12)])
+    return truth, st.v_w, links, rel, start
+
+
+def test_semi_pose_graph_imu_factors_bridge_a_gap():
+    """Without IMU factors the BA cannot move the keyframes after the gap (the graph is
+    disconnected); with them it puts every keyframe back on the truth."""
+    truth, v, links, rel, start = _imu_gap_problem()
     # the gate's IMU link across the gap: the true relative pose, covariance in [v, ω] order
-    T_56, cov = L.imu_relative_pose(truth[5], st.v_w[5], links[5][2], 9.81, 0.1, 0.05, 0.005)
+    T_56, cov = L.imu_relative_pose(truth[5], v[5], links[5][2], 9.81, 0.1, 0.05, 0.005)
     e = L.log_se3(L._compose(L._inverse(L._compose(L._inverse(truth[5]), truth[6])), T_56))
     assert np.linalg.norm(e[:3]) < 2e-3 and np.linalg.norm(e[3:]) < 1e-3, e
     assert np.all(np.linalg.eigvalsh(cov) > 0)
     np.testing.assert_allclose(np.diag(cov)[:3], (0.1 * 0.5) ** 2 + (0.5 * 0.05 * 0.25) ** 2, rtol=0.05)
     np.testing.assert_allclose(np.diag(cov)[3:], (0.005 * 0.5) ** 2, rtol=0.2)
-    off = _exp([0.4, -0.3, 0.0, 0.0, 0.0, 0.2])
-    start = np.stack([truth[k] if k <= 5 else L._compose(off, truth[k]) for k in range(12)])
     rig = scene.make_rig(1)
     D = np.ones((12, 1, scene.H, scene.W), np.float32)
-    imu = dict(links=links, v=st.v_w, bias=np.zeros((12, 6)), gravity=9.81)
+    imu = dict(links=links, v=v, bias=np.zeros((12, 6)), gravity=9.81)
     without = optimize(rig, start, D, rel, None, iters=6)
     with_imu = optimize(rig, start, D, rel, None, iters=6, imu=imu)
     err = lambda T: np.linalg.norm(T[:, 4:] - truth[:, 4:], axis=1)  # noqa: E731
     assert err(without["T_w_b"])[6:].min() > 0.3  # nothing links them to the rest
     assert with_imu["status"] == 0 and err(with_imu["T_w_b"]).max() < 0.01, err(with_imu["T_w_b"])
-    np.testing.assert_allclose(with_imu["v"], st.v_w, atol=0.02)
+    np.testing.assert_allclose(with_imu["v"], v, atol=0.02)
+
+
+@pytest.mark.parametrize("mode", ["gaps", "none"])
+def test_backend_uses_imu_factors_on_links_without_a_relative_pose_factor(mode):
+    """The backend's default takes the IMU factor only where the frontend left no relative-pose
+    factor (the gap), and that alone reconnects the graph."""
+    from bamf_jax.backend import Backend, BackendConfig
+    from tests.backend import twin_scene as TS
+
+    truth, v, links, rel, start = _imu_gap_problem()
+    rig = scene.make_rig(1)
+    bk = Backend(BackendConfig(retrieval=False, imu_factors=mode), TS.build_rig(), 1, 8, 8, inertial=True)
+    h, w = bk.store.h, bk.store.w
+    by_i = {i: T for i, _, T, _ in rel}
+    for k in range(12):
+        has = k in by_i
+        bk.store.add({"key": k, "T_w_b": start[k], "v": v[k], "bias": np.zeros(6), "disps": np.ones((1, h, w)),
+                      "conf": np.ones((1, h, w)), "images": np.zeros((bk.store.cams, bk.store.H, bk.store.W), np.uint8),
+                      "gauge_scale": 1.0, "gauge_R": np.array([1.0, 0, 0, 0]), "gauge_t": np.zeros(3),
+                      "rel_valid": np.array([has]), "rel_key_j": np.array([k + 1]),
+                      "rel_T": (by_i[k] if has else np.array([1.0, 0, 0, 0, 0, 0, 0]))[None],
+                      "rel_cov": np.diag([1e-6] * 6)[None], "rel_m": np.array([1000]),
+                      "pim": links[min(k, 10)][2], "pim_valid": k < 11, "pim_key_j": k + 1})
+    bk._run_ba(6, "final")
+    call = bk.calls[-1]
+    err = np.linalg.norm(bk.store.T_w_b[:, 4:] - truth[:, 4:], axis=1)
+    if mode == "gaps":
+        assert call["imu_factors"] == 1 and err.max() < 0.02, err
+    else:
+        assert call["imu_factors"] == 0 and err[6:].min() > 0.3

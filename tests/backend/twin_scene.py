@@ -58,6 +58,13 @@ def grid_disps(ranges: np.ndarray, stride: int = STRIDE) -> np.ndarray:
     return np.where(ok, 1.0 / np.where(ok, blk.mean(0), 1.0), 0.0).astype(np.float32)
 
 
+def build_rig():
+    """The processing-size rig of the scene (TUM-VI, 128×128)."""
+    from bamf_jax.sim.rigs import load_rig
+
+    return load_rig("tumvi").rig.resized(SIZE, SIZE)
+
+
 def build(laps_kf: int = 19, revisit_kf: int = 6, dt: float = 0.3, seed: int = 0) -> Scene:
     from bamf_jax.sim import world as worlds
     from bamf_jax.sim.render import render_frame, rig_rays
