@@ -85,15 +85,18 @@ class Backend:
         grid = rig.feature_grid(stride)
         self.rig = grid
         self.store = KeyframeStore(num_depth, int(grid.height), int(grid.width), rig.num_cameras, H, W)
-        self.flow = ClassicalFlow(lens_masks(rig), stride=stride, warm_start=True)
         self.prep_rig, self.stride = rig, stride
         self.vocab = None
         if cfg.retrieval:
             from bamf_jax.backend import retrieval as RT
 
             self.vocab = RT.Vocabulary.load(cfg.vocabulary or RT.DEFAULT_VOCABULARY)
-            self.orb_masks = RT.lens_patch_masks(lens_masks(rig), W)
-            self.rig_tables = RT.RigTables.of(rig)
+            self.rig_tables = RT.RigTables.of(rig)  # the lens masks are its validity (one unprojection)
+            lens = self.rig_tables.valid
+            self.orb_masks = RT.lens_patch_masks(lens, W)
+        else:
+            lens = lens_masks(rig)
+        self.flow = ClassicalFlow(lens, stride=stride, warm_start=True)
         self.thresh = cfg.loop_thresh_at(W)
         self.min_gap = cfg.min_gap or buffer
         self.loops: list[Loop] = []
@@ -170,10 +173,9 @@ class Backend:
         if n_old <= 0 or b < 1:
             return False
         t0 = time.perf_counter()
-        F = st.features
-        v = F[b].bow
-        ref = float(RT.scores(v, F[b - 1].bow[None])[0])
-        s = RT.scores(v, np.stack([f.bow for f in F[:n_old]]))
+        F, V = st.features, st.bows
+        ref = float(RT.scores(V[b], V[b - 1 : b])[0])
+        s = RT.scores(V[b], V[:n_old])
         eta = s / max(ref, 1e-6)
         self.timing["retrieval"] += time.perf_counter() - t0
         tried = 0

@@ -20,15 +20,10 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import numpy as np
 
 from bamf_jax.slam import gauge as G
-
-
-def _leaves(tree):
-    import jax
-
-    return jax.tree.leaves(tree)
 
 
 @dataclasses.dataclass
@@ -57,6 +52,7 @@ class KeyframeStore:
         self._images = np.zeros((capacity, cams, H, W), np.uint8)
         self.factors: list[RelFactor] = []
         self.features: list = []  # retrieval.Features per entry (empty without retrieval)
+        self._bow = np.zeros((0, 0), np.float32)  # their BoW vectors, one row per entry
         # IMU to the successor: (Preintegrated with numpy leaves, key_j) per entry, or None
         self.imu: list = []
         self.world = (1.0, np.array([1.0, 0, 0, 0]), np.zeros(3))
@@ -77,6 +73,11 @@ class KeyframeStore:
         return self._bias[: len(self)]
 
     @property
+    def bows(self) -> np.ndarray:
+        """(K, words) the entries' BoW vectors (retrieval), without a copy per query."""
+        return self._bow[: len(self)]
+
+    @property
     def disps(self) -> np.ndarray:
         return self._disps[: len(self)]
 
@@ -95,7 +96,7 @@ class KeyframeStore:
         n = len(self)
         arrays = sum(a[:n].nbytes for a in (self._T, self._v, self._bias, self._disps, self._conf, self._images))
         arrays += 8 * n  # keys
-        arrays += sum(sum(np.asarray(x).nbytes for x in _leaves(m[0])) for m in self.imu if m is not None)
+        arrays += sum(sum(np.asarray(x).nbytes for x in jax.tree.leaves(m[0])) for m in self.imu if m is not None)
         return int(arrays + len(self.factors) * (2 * 8 + (7 + 36) * 8 + 8) + sum(f.nbytes for f in self.features))
 
     def _grow(self) -> None:
@@ -130,6 +131,12 @@ class KeyframeStore:
         self.index[key] = k
         if features is not None:
             self.features.append(features)
+            if self._bow.shape[0] < self._T.shape[0]:  # first entry, or the store grew
+                bow = np.zeros((self._T.shape[0], features.bow.shape[0]), np.float32)
+                if self._bow.size:
+                    bow[: self._bow.shape[0]] = self._bow
+                self._bow = bow
+            self._bow[k] = features.bow
         D = np.diag([s, s, s, 1.0, 1.0, 1.0])
         valid = np.atleast_1d(np.asarray(r["rel_valid"]))
         for k in np.flatnonzero(valid):

@@ -231,7 +231,6 @@ def test_backend_uses_imu_factors_on_links_without_a_relative_pose_factor(mode):
     from tests.backend import twin_scene as TS
 
     truth, v, links, rel, start = _imu_gap_problem()
-    rig = scene.make_rig(1)
     bk = Backend(BackendConfig(retrieval=False, imu_factors=mode), TS.build_rig(), 1, 8, 8, inertial=True)
     h, w = bk.store.h, bk.store.w
     by_i = {i: T for i, _, T, _ in rel}

@@ -77,6 +77,7 @@ def test_pnp_relative_pose_matches_ground_truth(scene):
 def test_revisit_after_drift_found_by_appearance_and_twins_rejected(scene, run):
     bk, found = run
     st = bk.store
+    np.testing.assert_array_equal(st.bows, np.stack([f.bow for f in st.features]))  # grown in place
     part = {st.keys[i]: scene.part[i] for i in range(len(st))}
     loops = [(part[lp.key_a], part[lp.key_b], lp) for lp in bk.loops]
     # No loop joins the twins; every twin candidate was proposed by appearance and failed the gate

@@ -68,10 +68,9 @@ def build_rig():
 def build(laps_kf: int = 19, revisit_kf: int = 6, dt: float = 0.3, seed: int = 0) -> Scene:
     from bamf_jax.sim import world as worlds
     from bamf_jax.sim.render import render_frame, rig_rays
-    from bamf_jax.sim.rigs import load_rig
     from bamf_jax.sim.trajectory import mount_rotation, parametric_motion
 
-    rig = load_rig("tumvi").rig.resized(SIZE, SIZE)
+    rig = build_rig()
     rays = rig_rays(rig)
     fn = parametric_motion("circle", (2.5, 2.0, 1.4), (1.0, 1.0, 1.0), R_v_b=mount_rotation(rays.R_b_c[0]), seed=seed)
     t_lap = np.arange(laps_kf) * dt
