@@ -27,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-minutes", type=float, help="stop (with a checkpoint) after this much wall time")
     parser.add_argument("--cache", help="cache rendered clips in this folder")
     parser.add_argument("--resume", action="store_true", help="continue the run in OUT up to --steps")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="OUT may hold files (another run's): they are removed before training starts")
     parser.add_argument("--no-progress", action="store_true", help="no progress line")
 
 
@@ -39,6 +41,18 @@ def config_from_args(args):
               edge_capacity=args.edges, seed=args.seed, lr=args.lr, steps=args.steps, batch=args.batch,
               checkpoint_every=args.checkpoint_every, cache_dir=args.cache)
     return TrainConfig(**kw)
+
+
+def check_run_folder(out, *, resume: bool, overwrite: bool, protect: tuple = ()) -> None:
+    """OUT, checked before any work: not a file, in a writable place, and empty unless the run
+    resumes (then it holds a checkpoint, checked by the caller) or ``overwrite`` (the caller then
+    removes another run's files, once every other check has passed)."""
+    from bamf_jax.io._atomic import check_output_dir
+
+    if resume:
+        check_output_dir(out, overwrite=True, option="OUT")
+        return
+    check_output_dir(out, overwrite=overwrite, option="OUT", protect=protect)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -56,9 +70,15 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--init {args.init!r}: not 'random' and not a params file")
         if args.resume and not (Path(args.out) / "checkpoint.msgpack").is_file():
             raise ValueError(f"--resume: {args.out} has no checkpoint.msgpack")
+        check_run_folder(Path(args.out), resume=args.resume, overwrite=args.overwrite,
+                         protect=tuple(p for p in (args.cache, None if args.init == "random" else args.init) if p))
         from bamf_jax.train.data import training_rig
 
         training_rig(cfg)  # validates the rig and camera count before any work
+        if args.overwrite and not args.resume and Path(args.out).is_dir():
+            import shutil
+
+            shutil.rmtree(args.out)
     except ValueError as e:
         print(f"bamf train: error: {e}", file=sys.stderr)
         return 2
@@ -75,10 +95,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"bamf train: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         print(f"bamf train: interrupted; resume with `bamf train {args.out} --resume --steps {cfg.steps} ...`",
               file=sys.stderr)
-        return 130
+        return 128 + getattr(e, "signum", 2)  # 130 for SIGINT, 143 for SIGTERM
     m = res["metrics"]
     print(f"step {res['step']} in {res['seconds']:.0f} s: " + ", ".join(f"{k} {v:.4g}" for k, v in sorted(m.items())))
     print(f"  params      {Path(args.out) / 'params.msgpack'}  (bamf run --flow rft --weights ...)")

@@ -29,6 +29,7 @@ import jax
 import numpy as np
 
 from bamf_jax import rft
+from bamf_jax.io._atomic import write_text_atomic
 from bamf_jax.train import checkpoint as ckpt
 from bamf_jax.train.config import TrainConfig
 from bamf_jax.train.data import sample_clip, stack, training_rig
@@ -227,7 +228,7 @@ def train(out: str | Path, cfg: TrainConfig, *, init: str = "random", resume: bo
         opt_state = init_opt_state(optimizer, params)
         for name in (METRICS_JSONL, METRICS_CSV, EVAL_JSONL):
             (out / name).unlink(missing_ok=True)
-    (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1, sort_keys=True) + "\n")
+    write_text_atomic(out / "config.json", json.dumps(dataclasses.asdict(cfg), indent=1, sort_keys=True) + "\n")
     rig = training_rig(cfg)
     mesh = _mesh_for(cfg)
     if mesh is not None:
@@ -240,8 +241,10 @@ def train(out: str | Path, cfg: TrainConfig, *, init: str = "random", resume: bo
     last: dict = {}
     stopping = {"flag": False}
 
-    def on_term(signum, frame):  # SIGTERM: finish like Ctrl-C
-        raise KeyboardInterrupt
+    def on_term(signum, frame):  # SIGTERM: finish like Ctrl-C, the signal named for the exit status
+        e = KeyboardInterrupt("SIGTERM")
+        e.signum = int(signum)
+        raise e
 
     old = signal.signal(signal.SIGTERM, on_term) if _main_thread() else None
     pool = concurrent.futures.ThreadPoolExecutor(1)

@@ -398,3 +398,30 @@ def test_convert_onto_a_folder_or_an_existing_file(tmp_path, capsys):
     assert code == 2
     _one_line_error(err, "convert", r"OUT .*old\.msgpack: exists \(pass --overwrite")
     assert f.read_bytes() == b"previous" and list(d.iterdir()) == [] and leftover_temporaries(f) == []
+
+
+def test_train_checks_its_out_first(tmp_path, capsys):
+    """``bamf train OUT``: a file, another run's folder without --overwrite, a folder that holds
+    a training run without --resume, and an unwritable place all fail before any work; nothing
+    of OUT is touched."""
+    f = tmp_path / "file"
+    f.write_text("keep")
+    code, err = _cli(["train", f, "--steps", "1"], capsys)
+    assert code == 2
+    _one_line_error(err, "train", r"OUT .*file: exists and is not a folder")
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "x").write_text("keep")
+    code, err = _cli(["train", other, "--steps", "1"], capsys)
+    assert code == 2
+    _one_line_error(err, "train", r"OUT .*other: folder exists and is not empty \(pass --overwrite")
+    code, err = _cli(["train", other, "--steps", "1", "--resume"], capsys)
+    assert code == 2
+    _one_line_error(err, "train", r"--resume: .*other has no checkpoint\.msgpack")
+    code, err = _cli(["train", other, "--steps", "1", "--rig", "nosuchrig", "--overwrite"], capsys)
+    assert code == 2 and "Traceback" not in err  # a bad option: OUT is not cleared
+    code, err = _cli(["train", other, "--steps", "1", "--cache", other / "clips", "--overwrite"], capsys)
+    assert code == 2
+    _one_line_error(err, "train", r"OUT .*other: replacing it would remove .*clips")
+    assert f.read_text() == "keep" and (other / "x").read_text() == "keep"
+    assert leftover_temporaries(other) == []
