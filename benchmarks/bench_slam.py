@@ -15,6 +15,7 @@ time and peak RSS. One JSON line per mode is appended to ``benchmarks/logs/issue
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import resource
 import sys
@@ -53,7 +54,7 @@ def hilti_score(res, syn) -> dict | None:
     return {"score": float(sc.score), "points": len(inside), "errors_cm": [float(100 * e) for e in sc.errors]}
 
 
-def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi") -> dict:
+def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi", backend_kw: dict | None = None) -> dict:
     from bamf_jax.backend import BackendConfig
     from bamf_jax.config import SlamConfig
     from bamf_jax.eval import ate
@@ -66,7 +67,7 @@ def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi") -> d
     else:
         cfg = SlamConfig.tumvi(image_size=(size, size), mode=front)
     t = time.perf_counter()
-    bcfg = None if not slam else BackendConfig(retrieval=slam != "distance")
+    bcfg = None if not slam else BackendConfig(**{"retrieval": slam != "distance", **(backend_kw or {})})
     res = run(syn.to_sequence(), cfg, flow="classical", progress=progress, backend=bcfg)
     wall = time.perf_counter() - t
     a = ate(res.trajectory, syn.frame_ground_truth, align_method="se3")
@@ -151,6 +152,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--modes", default="vo,vo-slam")
     ap.add_argument("--progress", action="store_true")
+    ap.add_argument("--backend", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a BackendConfig field for the SLAM modes (repeatable), e.g. imu_factors=all")
     ap.add_argument("--pgo-scaling", action="store_true",
                     help="only the BA's cost against the number of keyframes (pcg vs dense Cholesky)")
     args = ap.parse_args()
@@ -158,6 +161,13 @@ def main() -> None:
         sys.path.insert(0, str(ROOT))
         pgo_scaling()
         return
+    backend_kw = {}
+    for kv in args.backend:
+        k, _, v = kv.partition("=")
+        try:
+            backend_kw[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            backend_kw[k] = v
     modes = args.modes.split(",")
     bad = [m for m in modes if m not in MODES]
     if bad:
@@ -189,8 +199,8 @@ def main() -> None:
     log = ROOT / "benchmarks" / "logs" / "issue13" / "bench_slam.jsonl"
     log.parent.mkdir(exist_ok=True)
     for m in modes:
-        r = run_mode(syn, m, args.size, args.progress, args.rig)
-        r.update(traj=args.traj, offset_s=args.offset, duration_s=args.duration, size=args.size, seed=args.seed,
+        r = run_mode(syn, m, args.size, args.progress, args.rig, backend_kw)
+        r.update(backend_kw=backend_kw if "slam" in m else None, traj=args.traj, offset_s=args.offset, duration_s=args.duration, size=args.size, seed=args.seed,
                  path_m=path, lazy=args.lazy, blockage=args.blockage, date=time.strftime("%Y-%m-%d %H:%M"))
         rows.append(r)
         with open(log, "a") as f:

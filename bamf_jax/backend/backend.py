@@ -58,6 +58,7 @@ class Loop:
     edges: dict  # ii/jj as keys (not indices), ca, cb, target, weight
     detector: str = "frame_distance"  # or "appearance"
     score: float = float("nan")  # the normalised BoW score (appearance loops)
+    m: int = 0  # weighted residuals of its edges
 
 
 @jax.jit
@@ -282,7 +283,7 @@ class Backend:
             keys = np.array([st.keys[a], st.keys[b]])
             self.loops.append(Loop(st.keys[a], st.keys[b], dist, confident, ref["median_px"], d2, ref["T_ab"], ref["cov"],
                                    ref["sigma2"], dict(ii=keys[ii], jj=keys[jj], ca=ca, cb=cb, target=corr.target,
-                                                       weight=corr.weight), detector, score))
+                                                       weight=corr.weight), detector, score, int(ref["m"])))
             return True
         finally:
             self.timing["verification"] += time.perf_counter() - t0
@@ -311,7 +312,13 @@ class Backend:
     def _problem(self):
         st, cfg = self.store, self.cfg
         idx = st.index
-        rel = [(idx[f.key_i], idx[f.key_j], f.T_ij, f.cov) for f in st.factors if f.key_i in idx and f.key_j in idx]
+        m_eff = cfg.factor_independent_residuals
+
+        def inflation(m: int) -> float:  # σ̂²H⁻¹ of m correlated residuals → m_eff independent ones
+            return max(1.0, m / m_eff) if m_eff > 0 else 1.0
+
+        rel = [(idx[f.key_i], idx[f.key_j], f.T_ij, f.cov * inflation(f.m)) for f in st.factors
+               if f.key_i in idx and f.key_j in idx]
         # The newest loops as reprojection edges (bounded); older ones as relative poses.
         edges, n_edges = [], 0
         for lp in reversed(self.loops):
@@ -320,7 +327,7 @@ class Backend:
                 edges.append(lp)
                 n_edges += e
             elif lp.key_a in idx and lp.key_b in idx:
-                rel.append((idx[lp.key_a], idx[lp.key_b], lp.T_ab, lp.cov))
+                rel.append((idx[lp.key_a], idx[lp.key_b], lp.T_ab, lp.cov * inflation(lp.m)))
         if edges:
             loop_edges = {
                 "ii": np.concatenate([[idx[int(k)] for k in lp.edges["ii"]] for lp in edges]).astype(np.int32),
@@ -328,7 +335,8 @@ class Backend:
                 "ca": np.concatenate([lp.edges["ca"] for lp in edges]),
                 "cb": np.concatenate([lp.edges["cb"] for lp in edges]),
                 "target": np.concatenate([lp.edges["target"] for lp in edges]),
-                "weight": np.concatenate([lp.edges["weight"] / max(lp.sigma2, 1e-12) for lp in edges]),
+                "weight": np.concatenate([lp.edges["weight"] / (max(lp.sigma2, 1e-12) * inflation(lp.m))
+                                          for lp in edges]),
             }
         else:
             loop_edges = None
