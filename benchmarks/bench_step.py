@@ -8,7 +8,8 @@ values) or the oracle. Two measurements, both after a warm-up that compiles:
   (what ``bamf run`` does), frames per second of the steady state;
 * latency: the same frames one at a time (a chunk of 1, its own compile), each frame's wall
   time split by whether it became a keyframe (keyframe ms, non-keyframe ms: the paper's
-  runtime table reports both).
+  runtime table reports both); beside them the split ``bamf run`` writes to stats.json,
+  fitted to the chunk wall times of the throughput run (``driver.split_frame_times``).
 
 Peak device memory from ``device.memory_stats()`` where the backend reports it (GPU), else
 the process's peak RSS.
@@ -123,6 +124,10 @@ def main() -> None:
         "machine": platform.processor() or platform.machine(), "fps": F / wall, "keyframes": res.stats["keyframes"],
         "keyframe_ms_median": float(np.median(kf_ms)) if kf_ms else None,
         "non_keyframe_ms_median": float(np.median(non_ms)) if non_ms else None,
+        "keyframe_ms_mean": float(np.mean(kf_ms)) if kf_ms else None,
+        "non_keyframe_ms_mean": float(np.mean(non_ms)) if non_ms else None,
+        # what stats.json reports for the chunked run: the split fitted to its chunk times
+        "run_split_ms": res.stats["timing_ms_keyframe_split"],
         "stage_ms": stage_ms,
         "peak_device_memory_mb": None if not mem else mem.get("peak_bytes_in_use", 0) / 2**20,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,

@@ -139,6 +139,10 @@ def print_summary(result, paths, gt=None) -> None:
           f"{s['fps']:.2f} frames/s, peak memory {s['peak_memory_mb']:.0f} MB")
     t = s["timing_ms_per_frame"]
     print("ms per frame: " + ", ".join(f"{k} {v:.1f}" for k, v in t.items()))
+    sp = s.get("timing_ms_keyframe_split")
+    if sp:
+        print(f"ms per keyframe {sp['keyframe']:.1f}, per other frame {sp['non_keyframe']:.1f} "
+              f"(fitted to the wall times of {sp['chunks']} chunks after the first)")
     if s.get("imu_initialized"):
         i = s["imu_init"]
         # ``keyframe`` is the frame index of the keyframe where the initialisation ran.

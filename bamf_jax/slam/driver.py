@@ -637,6 +637,7 @@ def run(seq: Sequence, cfg: SlamConfig, flow: str = "classical", weights: str | 
     device_s = 0.0
     done = 0
     first_chunk_s = None
+    chunk_times: list[tuple[float, int, int]] = []
     failure = None
     for start in range(0, F, chunk):
         frames = src.chunk(start, chunk)
@@ -650,6 +651,9 @@ def run(seq: Sequence, cfg: SlamConfig, flow: str = "classical", weights: str | 
         device_s += dt
         if first_chunk_s is None:
             first_chunk_s = dt
+        else:  # (seconds, keyframes, other frames) of each chunk after the compiling one
+            kf = int(np.sum(np.asarray(outs.is_keyframe) & np.asarray(outs.valid)))
+            chunk_times.append((dt, kf, int(np.sum(np.asarray(outs.valid))) - kf))
         n_ret = len(rec.retired)
         rec.absorb(outs)
         if bk is not None:
@@ -670,7 +674,31 @@ def run(seq: Sequence, cfg: SlamConfig, flow: str = "classical", weights: str | 
             break
     wall = time.perf_counter() - t_start
     return _result(seq, model, prep, flow, rec, src, state, dict(done=done, F=F, failure=failure, wall=wall, chunk=chunk,
-                                                                  device_s=device_s, first_chunk_s=first_chunk_s), bk)
+                                                                  device_s=device_s, first_chunk_s=first_chunk_s,
+                                                                  chunk_times=chunk_times), bk)
+
+
+def split_frame_times(chunk_times: list[tuple[float, int, int]]) -> dict | None:
+    """Keyframe and non-keyframe milliseconds (the paper's runtime table) from the chunks'
+    wall times: a frame runs inside a scanned chunk, so its own time is not observable; the
+    least-squares fit of ``t_chunk = n_kf · t_kf + n_other · t_other`` over the chunks after the
+    first (which compiles) separates the two, with non-negative times. None when the chunks
+    do not separate them (fewer than 3, or keyframe counts that never vary relative to the
+    chunk size)."""
+    if len(chunk_times) < 3:
+        return None
+    A = np.array([[k, o] for _, k, o in chunk_times], np.float64)
+    b = np.array([t for t, _, _ in chunk_times], np.float64)
+    if np.linalg.matrix_rank(A) < 2:
+        return None
+    x, *_ = np.linalg.lstsq(A, b, rcond=None)
+    if x[0] < 0 or x[1] < 0:  # the non-negative solution lies on a boundary: one time alone
+        x = np.array([max(b @ A[:, 0] / (A[:, 0] @ A[:, 0]), 0.0), 0.0]) if x[1] < 0 else \
+            np.array([0.0, max(b @ A[:, 1] / (A[:, 1] @ A[:, 1]), 0.0)])
+    resid = b - A @ x
+    return {"keyframe": 1e3 * float(x[0]), "non_keyframe": 1e3 * float(x[1]), "chunks": len(chunk_times),
+            "rms_residual_ms_per_chunk": 1e3 * float(np.sqrt(np.mean(resid ** 2))),
+            "method": "least squares over the chunks' wall times after the first"}
 
 
 def _result(seq, model, prep, flow, rec: Records, src: FrameSource, state, r: dict, bk=None) -> RunResult:
@@ -714,6 +742,7 @@ def _result(seq, model, prep, flow, rec: Records, src: FrameSource, state, r: di
         "fps_after_first_chunk": (done - min(chunk, done)) / steady if done > chunk else None,
         "timing_s": {"io": src.io_s, "device": r["device_s"], "first_chunk_incl_compile": first_chunk_s},
         "timing_ms_per_frame": {"io": 1e3 * src.io_s / max(done, 1), "device": 1e3 * r["device_s"] / max(done, 1)},
+        "timing_ms_keyframe_split": split_frame_times(r.get("chunk_times", [])),
         "chunk": chunk,
         "peak_memory_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "mode": prep.cfg.mode,

@@ -1,0 +1,41 @@
+"""The keyframe / non-keyframe split of the run's chunk wall times (stats.json)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bamf_jax.slam.driver import split_frame_times
+
+
+def test_split_recovers_the_two_times():
+    rng = np.random.default_rng(0)
+    t_kf, t_other = 0.9, 0.012
+    chunks = []
+    for _ in range(40):
+        k = int(rng.integers(0, 7))
+        o = 16 - k
+        chunks.append((k * t_kf + o * t_other + rng.normal(0, 1e-3), k, o))
+    s = split_frame_times(chunks)
+    assert s["keyframe"] == pytest.approx(900.0, rel=0.01)
+    assert s["non_keyframe"] == pytest.approx(12.0, rel=0.1)
+    assert s["chunks"] == 40 and s["rms_residual_ms_per_chunk"] < 2.0
+
+
+def test_split_needs_chunks_that_separate_the_two():
+    assert split_frame_times([(1.0, 2, 14), (1.1, 3, 13)]) is None  # too few
+    assert split_frame_times([(1.0, 2, 14)] * 5) is None  # one mix of frames only
+    assert split_frame_times([]) is None
+
+
+def test_split_keeps_times_non_negative():
+    # Keyframes cost 10 ms more than other frames' 10 ms in truth, but chunk noise makes the
+    # unconstrained fit of the other frames negative: it is clamped to 0 and the keyframe time
+    # is the fit of the keyframe column alone.
+    chunks = [(0.20, 10, 6), (0.31, 15, 1), (0.15, 8, 8), (0.26, 13, 3)]
+    A = np.array([[k, o] for _, k, o in chunks], float)
+    b = np.array([t for t, _, _ in chunks])
+    assert np.linalg.lstsq(A, b, rcond=None)[0][1] < 0
+    s = split_frame_times(chunks)
+    assert s["non_keyframe"] == 0.0
+    assert s["keyframe"] == pytest.approx(1e3 * (b @ A[:, 0]) / (A[:, 0] @ A[:, 0]))
