@@ -83,8 +83,9 @@ def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi", back
                    backend_s=b["timing_s"], ba_calls=b["ba_calls"], store_bytes_per_kf=b["store_bytes_per_keyframe"],
                    store_peak_mb=b["store_peak_mb"], d2=[lp["d2"] for lp in res.loops],
                    by_detector=b["loops_accepted_by_detector"], candidates_by=b["loop_candidates_by_detector"],
-                   loops_detail=[((lp["t_a_ns"] - t0) * 1e-9, (lp["t_b_ns"] - t0) * 1e-9, lp["detector"])
-                                 for lp in res.loops],
+                   loops_detail=[((lp["t_a_ns"] - t0) * 1e-9, (lp["t_b_ns"] - t0) * 1e-9, lp["detector"],
+                                  lp["distance_px"]) for lp in res.loops],
+                   frame_distance_threshold_px=b["frame_distance_threshold_px"],
                    last_ba=b["ba_calls_detail"][-1] if b["ba_calls_detail"] else None)
     return out
 
@@ -217,6 +218,14 @@ def main() -> None:
         hs = "" if not r.get("hilti") else f" Hilti score {r['hilti']['score']:.1f} ({r['hilti']['points']} points)"
         print(f"| {r['mode']} | {100 * r['ate_m']:.2f} cm | {100 * r['ate_kf_m']:.2f} cm | {100 * r['final_err_m']:.2f} cm | "
               f"{r['keyframes']} | {loops} | {bs:.1f} | {r['wall_s']:.0f} |{hs}")
+    for r in rows:  # an appearance loop's pair was not a frame-distance candidate: its induced flow
+        app = [d for *_, det, d in r.get("loops_detail", []) if det == "appearance"]  # was over the threshold
+        if app:
+            fin = np.array([d for d in app if np.isfinite(d)])
+            print(f"{r['mode']}: {len(app)} loops found by appearance only; their frame distance at detection "
+                  f"{'min %.1f, median %.1f grid px' % (fin.min(), np.median(fin)) if len(fin) else 'none finite'}"
+                  f"{f' ({len(app) - len(fin)} not measurable: under half the grid reprojects)' if len(fin) < len(app) else ''}"
+                  f", threshold {r['frame_distance_threshold_px']:.1f}")
     base = {r["mode"]: r for r in rows}
     for odo, sl in (("vo", "vo-slam"), ("vio", "slam"), ("vo", "vo-slam-dist"), ("vio", "slam-dist"),
                     ("vo-slam-dist", "vo-slam"), ("slam-dist", "slam")):
