@@ -406,6 +406,7 @@ class Backend:
             "store_bytes_per_keyframe": self.store.bytes_per_keyframe(),
             "store_peak_mb": self.peak_store_bytes / 2**20,
             "loop_candidates": self.candidates,
+            "frame_distance_threshold_px": float(self.thresh),
             "loop_candidates_by_detector": dict(self.candidates_by),
             "loops_accepted": len(self.loops),
             "gate_links_bridged_by_imu": self.imu_bridged,
