@@ -312,13 +312,8 @@ class Backend:
     def _problem(self):
         st, cfg = self.store, self.cfg
         idx = st.index
-        m_eff = cfg.factor_independent_residuals
-
-        def inflation(m: int) -> float:  # σ̂²H⁻¹ of m correlated residuals → m_eff independent ones
-            return max(1.0, m / m_eff) if m_eff > 0 else 1.0
-
-        rel = [(idx[f.key_i], idx[f.key_j], f.T_ij, f.cov * inflation(f.m)) for f in st.factors
-               if f.key_i in idx and f.key_j in idx]
+        c = cfg.factor_cov_scale  # σ̂²H⁻¹ of correlated dense-flow residuals, calibrated
+        rel = [(idx[f.key_i], idx[f.key_j], f.T_ij, f.cov * c) for f in st.factors if f.key_i in idx and f.key_j in idx]
         # The newest loops as reprojection edges (bounded); older ones as relative poses.
         edges, n_edges = [], 0
         for lp in reversed(self.loops):
@@ -327,7 +322,7 @@ class Backend:
                 edges.append(lp)
                 n_edges += e
             elif lp.key_a in idx and lp.key_b in idx:
-                rel.append((idx[lp.key_a], idx[lp.key_b], lp.T_ab, lp.cov * inflation(lp.m)))
+                rel.append((idx[lp.key_a], idx[lp.key_b], lp.T_ab, lp.cov * c))
         if edges:
             loop_edges = {
                 "ii": np.concatenate([[idx[int(k)] for k in lp.edges["ii"]] for lp in edges]).astype(np.int32),
@@ -335,8 +330,7 @@ class Backend:
                 "ca": np.concatenate([lp.edges["ca"] for lp in edges]),
                 "cb": np.concatenate([lp.edges["cb"] for lp in edges]),
                 "target": np.concatenate([lp.edges["target"] for lp in edges]),
-                "weight": np.concatenate([lp.edges["weight"] / (max(lp.sigma2, 1e-12) * inflation(lp.m))
-                                          for lp in edges]),
+                "weight": np.concatenate([lp.edges["weight"] / (max(lp.sigma2, 1e-12) * c) for lp in edges]),
             }
         else:
             loop_edges = None

@@ -38,17 +38,16 @@ class BackendConfig:
     gate_cov_scale: float = 100.0
     """Inflation of the graph's and the loop's covariances in the gate: σ̂²H⁻¹ holds the depths
     fixed and is overconfident for drift (see the backend docs for the measured d² values)."""
-    factor_independent_residuals: float = 50.0
+    factor_cov_scale: float = 100.0
     """Calibration of the dense-flow factors in the semi-pose-graph BA (relative-pose factors,
-    loops as relative poses, loop reprojection edges): a factor from ``m`` weighted residuals
-    carries the information of this many independent ones, i.e. its covariance σ̂²H⁻¹ is
-    multiplied by ``m / this`` (when > 1). σ̂²H⁻¹ treats every pixel of the dense flow as an
-    independent measurement, but neighbouring pixels' errors are correlated (the flow's
-    smoothness, shared depth errors): against ground truth, the frontend's factors had a mean
-    NEES of 700 (TUM-VI rig, 256², m ≈ 7200) and 1010 (Hilti 4 cameras, 256×192, m ≈ 8000)
-    where 6 is calibrated, i.e. 47–62 independent residuals. Only the weights *against* the IMU
-    factors and the roll/pitch prior change (scaling every vision factor alike moves no optimum).
-    0: σ̂²H⁻¹ as the paper has it."""
+    loops as relative poses, loop reprojection edges): their covariance σ̂²H⁻¹ is multiplied by
+    this. σ̂²H⁻¹ treats every pixel of the dense flow as an independent measurement, but
+    neighbouring pixels' errors are correlated (the flow's smoothness, shared depth errors), so
+    it is overconfident by about the number of pixels per correlated patch: against ground
+    truth the frontend's factors had a mean NEES of 700 (TUM-VI rig, 256², m ≈ 7200 residuals)
+    and 1010 (Hilti 4 cameras, 256×192, m ≈ 8000) where 6 is calibrated, i.e. 117–168×. Scaling
+    every vision factor alike moves no optimum: only their weight against the IMU factors and
+    the roll/pitch prior changes. 1: σ̂²H⁻¹ as the paper has it."""
     every: int = 25
     """Semi-pose-graph BA every this many retired keyframes (besides after each accepted loop);
     0: only after loops and at the end."""
@@ -107,8 +106,8 @@ class BackendConfig:
             raise ValueError(f"BackendConfig.imu_factors={self.imu_factors!r} must be 'all', 'gaps' or 'none'")
         if self.linear_solver not in ("pcg", "cholesky"):
             raise ValueError(f"BackendConfig.linear_solver={self.linear_solver!r} must be 'pcg' or 'cholesky'")
-        if not self.factor_independent_residuals >= 0:
-            raise ValueError(f"BackendConfig.factor_independent_residuals={self.factor_independent_residuals!r} must be >= 0")
+        if not self.factor_cov_scale > 0:
+            raise ValueError(f"BackendConfig.factor_cov_scale={self.factor_cov_scale!r} must be > 0")
         for name in ("min_gap", "nms", "every", "min_interval"):
             if getattr(self, name) < 0:
                 raise ValueError(f"BackendConfig.{name}={getattr(self, name)!r} must be >= 0")
