@@ -250,3 +250,37 @@ def test_backend_uses_imu_factors_on_links_without_a_relative_pose_factor(mode):
         assert call["imu_factors"] == 1 and err.max() < 0.02, err
     else:
         assert call["imu_factors"] == 0 and err[6:].min() > 0.3
+
+
+def test_factor_cov_scale_inflates_every_dense_flow_factor_alike():
+    """``factor_cov_scale`` multiplies the covariance of every relative-pose factor (odometry and
+    loops) and divides the loop edges' weights by the same number; the IMU factors keep theirs."""
+    from bamf_jax.backend import Backend, BackendConfig
+    from bamf_jax.backend.backend import Loop
+    from tests.backend import twin_scene as TS
+
+    truth, v, links, rel, start = _imu_gap_problem()
+    out = {}
+    for c in (1.0, 100.0):
+        bk = Backend(BackendConfig(retrieval=False, factor_cov_scale=c, loop_edge_capacity=2), TS.build_rig(), 1, 8, 8,
+                     inertial=True)
+        h, w = bk.store.h, bk.store.w
+        for k in range(12):
+            bk.store.add({"key": k, "T_w_b": start[k], "v": v[k], "bias": np.zeros(6), "disps": np.ones((1, h, w)),
+                          "conf": np.ones((1, h, w)), "images": np.zeros((bk.store.cams, bk.store.H, bk.store.W), np.uint8),
+                          "gauge_scale": 1.0, "gauge_R": np.array([1.0, 0, 0, 0]), "gauge_t": np.zeros(3),
+                          "rel_valid": np.array([k < 11]), "rel_key_j": np.array([k + 1]),
+                          "rel_T": truth[:1], "rel_cov": np.diag([1e-6] * 3 + [2e-6] * 3)[None], "rel_m": np.array([1000]),
+                          "pim": links[min(k, 10)][2], "pim_valid": k < 11, "pim_key_j": k + 1})
+        edges = dict(ii=np.array([0, 9]), jj=np.array([9, 0]), ca=np.zeros(2, np.int32), cb=np.zeros(2, np.int32),
+                     target=np.zeros((2, h, w, 2), np.float32), weight=np.ones((2, h, w, 2), np.float32))
+        for a in (0, 1):  # the newer loop enters as edges (capacity 2), the older as a relative pose
+            bk.loops.append(Loop(a, 9, 1.0, 1.0, 0.1, 1.0, truth[0], np.diag([4e-6] * 6), 0.25, edges))
+        out[c] = bk._problem()
+    (rel1, e1), (rel100, e100) = out[1.0], out[100.0]
+    assert len(rel1) == len(rel100) == 12  # 11 odometry + the older loop
+    for (i, j, T, cov1), (i2, j2, T2, cov100) in zip(rel1, rel100):
+        assert (i, j) == (i2, j2) and np.array_equal(T, T2)
+        np.testing.assert_allclose(cov100, 100.0 * cov1)
+    np.testing.assert_allclose(e1["weight"], 4.0)  # 1 / σ̂² = 1 / 0.25
+    np.testing.assert_allclose(e100["weight"], 0.04)

@@ -1,0 +1,98 @@
+"""Calibration of the frontend's relative-pose factors against exact ground truth (issue 13).
+
+A VIO run with DIS flow on a synthetic sequence; for every relative-pose factor (T_ij, Σ =
+σ̂²H⁻¹, the paper's covariance with the degrees-of-freedom normalisation) of two keyframes
+that are keyframes at the end, the error against the true relative pose e = Log(T_gt⁻¹ T_ij)
+and its NEES eᵀ Σ⁻¹ e. A calibrated 6-DoF covariance gives a mean NEES of 6; the ratio
+mean NEES / 6 is what ``BackendConfig.factor_cov_scale`` stands for. Printed also: the error
+of the factor's mean against the error of the run's own relative pose (its keyframe
+estimates), and the predicted standard deviations.
+
+    python benchmarks/bench_factor_nees.py --rig tumvi     # the demo sequence (room1, 8 s, 256²)
+    python benchmarks/bench_factor_nees.py --rig hilti --duration 30
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--rig", choices=("tumvi", "hilti"), default="tumvi")
+    ap.add_argument("--duration", type=float, default=8.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--log", default=None)
+    args = ap.parse_args()
+
+    import jax.numpy as jnp
+    import jaxlie
+
+    from bamf_jax.commands._common import enable_compilation_cache
+    from bamf_jax.config import SlamConfig
+    from bamf_jax.eval import ate
+    from bamf_jax.sim import SimConfig, synthesize
+    from bamf_jax.sim.rigs import real_data_dir
+    from bamf_jax.slam import run
+
+    enable_compilation_cache()
+    if args.rig == "tumvi":
+        sim = SimConfig.demo(args.duration, (256, 256), seed=args.seed)
+        cfg = SlamConfig.tumvi(image_size=(256, 256), mode="vio")
+    else:
+        gt = real_data_dir() / "hilti2022" / "groundtruth_2022" / \
+            "exp_06_construction_upper_level_hard_2022-03-03-12-08-37_imu.txt"
+        sim = SimConfig(rig="hilti2022_4cam", size=(256, 192), trajectory=str(gt), trajectory_offset_s=10.0,
+                        duration_s=args.duration, seed=args.seed)
+        cfg = SlamConfig.hilti2022(image_size=(256, 192), cameras=None, mode="vio")
+    syn = synthesize(sim)
+    res = run(syn.to_sequence(), cfg, flow="classical", progress=False)
+    gt = syn.frame_ground_truth
+    est = {int(np.searchsorted(syn.frame_ts_ns, t)): res.keyframes.wxyz_xyz[k] for k, t in enumerate(res.keyframes.ts_ns)}
+
+    def se3(x):
+        return jaxlie.SE3(jnp.asarray(x, jnp.float32))
+
+    rows = []
+    for f in res.relative_poses:
+        if f.key_i not in est or f.key_j not in est:
+            continue
+        T_gt = se3(gt.wxyz_xyz[f.key_i]).inverse() @ se3(gt.wxyz_xyz[f.key_j])
+        e_f = np.asarray((T_gt.inverse() @ se3(f.T_ij)).log(), np.float64)
+        e_r = np.asarray((T_gt.inverse() @ (se3(est[f.key_i]).inverse() @ se3(est[f.key_j]))).log(), np.float64)
+        info = np.linalg.inv(f.cov)
+        rows.append(dict(nees=float(e_f @ info @ e_f), t_err=float(np.linalg.norm(e_f[:3])),
+                         r_err_deg=float(np.degrees(np.linalg.norm(e_f[3:]))), run_t_err=float(np.linalg.norm(e_r[:3])),
+                         run_r_err_deg=float(np.degrees(np.linalg.norm(e_r[3:]))),
+                         sigma_t=float(np.sqrt(np.trace(f.cov[:3, :3]))),
+                         sigma_r_deg=float(np.degrees(np.sqrt(np.trace(f.cov[3:, 3:])))), m=int(f.n_residuals)))
+    if not rows:
+        raise SystemExit("no relative-pose factor between final keyframes")
+    col = lambda k: np.array([r[k] for r in rows])  # noqa: E731
+    nees = col("nees")
+    out = {"bench": "factor_nees", "rig": args.rig, "duration_s": args.duration, "seed": args.seed,
+           "factors": len(rows), "kf_ate_m": float(ate(res.keyframes, gt, align_method="se3").stats.rmse),
+           "nees_mean": float(nees.mean()), "nees_median": float(np.median(nees)),
+           "cov_scale_for_nees_6": float(nees.mean() / 6.0), "m_median": float(np.median(col("m"))),
+           "factor_t_err_median_m": float(np.median(col("t_err"))), "run_t_err_median_m": float(np.median(col("run_t_err"))),
+           "factor_r_err_median_deg": float(np.median(col("r_err_deg"))),
+           "run_r_err_median_deg": float(np.median(col("run_r_err_deg"))),
+           "sigma_t_median_m": float(np.median(col("sigma_t"))), "sigma_r_median_deg": float(np.median(col("sigma_r_deg"))),
+           "date": time.strftime("%Y-%m-%d %H:%M")}
+    print(json.dumps(out, indent=1))
+    print(f"\n{len(rows)} factors (median {out['m_median']:.0f} residuals): mean NEES {out['nees_mean']:.0f} "
+          f"(median {out['nees_median']:.0f}; calibrated: 6) -> covariance scale {out['cov_scale_for_nees_6']:.0f}")
+    if args.log:
+        with open(args.log, "a") as fh:
+            fh.write(json.dumps(out) + "\n")
+
+
+if __name__ == "__main__":
+    main()
