@@ -38,16 +38,20 @@ class BackendConfig:
     gate_cov_scale: float = 100.0
     """Inflation of the graph's and the loop's covariances in the gate: σ̂²H⁻¹ holds the depths
     fixed and is overconfident for drift (see the backend docs for the measured d² values)."""
-    factor_cov_scale: float = 100.0
+    factor_cov_scale: float = 1.0
     """Calibration of the dense-flow factors in the semi-pose-graph BA (relative-pose factors,
     loops as relative poses, loop reprojection edges): their covariance σ̂²H⁻¹ is multiplied by
-    this. σ̂²H⁻¹ treats every pixel of the dense flow as an independent measurement, but
-    neighbouring pixels' errors are correlated (the flow's smoothness, shared depth errors), so
-    it is overconfident by about the number of pixels per correlated patch: against ground
-    truth the frontend's factors had a mean NEES of 700 (TUM-VI rig, 256², m ≈ 7200 residuals)
-    and 1010 (Hilti 4 cameras, 256×192, m ≈ 8000) where 6 is calibrated, i.e. 117–168×. Scaling
-    every vision factor alike moves no optimum: only their weight against the IMU factors and
-    the roll/pitch prior changes. 1: σ̂²H⁻¹ as the paper has it."""
+    this. σ̂²H⁻¹ treats every pixel of the dense flow as an independent measurement; against
+    ground truth (``benchmarks/bench_factor_nees.py``) the frontend's factors have a mean NEES
+    of 701 (TUM-VI rig, 256², m ≈ 7200 residuals) and about 1010 (Hilti 4 cameras, 256×192,
+    m ≈ 8000) where 6 is calibrated, i.e. they are 117–168× overconfident. Scaling every vision
+    factor alike moves no optimum in VO; in VIO it changes their weight against the IMU factors
+    and the roll/pitch prior. Measured with 100 (RESULTS.md, bench_slam "factor calibration"):
+    the 8 s demo 0.41 → 0.37 cm, but Hilti exp06 140 s 3.28 → 3.39 cm ("gaps") and 3.16 → 3.22 cm
+    ("all"): the IMU factors the backend holds are consistent with the truth (χ² 10–36 per
+    15-dim factor) but not with the frontend's estimate (up to 230), whose own balance of vision
+    and IMU is the uncalibrated one, so the default stays the paper's 1 until the frontend is
+    calibrated the same way."""
     every: int = 25
     """Semi-pose-graph BA every this many retired keyframes (besides after each accepted loop);
     0: only after loops and at the end."""
