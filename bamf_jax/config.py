@@ -112,6 +112,11 @@ class SlamConfig:
     robust: str = "huber"
     """Robust kernel: "huber", or "cauchy" (redescending) for correspondences with outliers
     that carry no confidence (``BAConfig.robust``)."""
+    relative_pose_mean: str = "step"
+    """Mean of the relative-pose factors a leaving keyframe hands to the backend: "step" (BAMF
+    §Semi-Pose-Graph BA: one Gauss-Newton step of T_ij on the edges i↔j alone, depths held) or
+    "estimate" (the window's own estimate T_w_bi⁻¹ T_w_bj, the joint optimum that the IMU
+    factors shaped too). The covariance is σ̂²H⁻¹ either way."""
     min_confident: float = 0.15
     """Tracking fails when fewer than this fraction of a new keyframe's residuals are confident."""
 
@@ -267,6 +272,8 @@ class SlamConfig:
         for a, b in self.stereo_pairs + self.cross_pairs:
             if a not in self.depth_cameras:
                 raise ValueError(f"SlamConfig: pair ({a}, {b}) starts at camera {a}, which has no depth map ({self.depth_cameras=})")
+        if self.relative_pose_mean not in ("step", "estimate"):
+            raise ValueError(f"SlamConfig.relative_pose_mean={self.relative_pose_mean!r} must be 'step' or 'estimate'")
         if self.robust not in ("huber", "cauchy"):
             raise ValueError(f"SlamConfig.robust={self.robust!r} must be 'huber' or 'cauchy'")
         if self.edge_capacity is not None and self.edge_capacity < 1:

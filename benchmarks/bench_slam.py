@@ -54,7 +54,8 @@ def hilti_score(res, syn) -> dict | None:
     return {"score": float(sc.score), "points": len(inside), "errors_cm": [float(100 * e) for e in sc.errors]}
 
 
-def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi", backend_kw: dict | None = None) -> dict:
+def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi", backend_kw: dict | None = None,
+             slam_kw: dict | None = None) -> dict:
     from bamf_jax.backend import BackendConfig
     from bamf_jax.config import SlamConfig
     from bamf_jax.eval import ate
@@ -63,9 +64,9 @@ def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi", back
     front, slam = MODES[mode]
     t0 = int(syn.frame_ts_ns[0])
     if rig == "hilti":  # the simulator's 4-camera rig: cam0, cam1, cam3, cam4 (upward camera dropped)
-        cfg = SlamConfig.hilti2022(image_size=(size, size * 3 // 4), cameras=None, mode=front)
+        cfg = SlamConfig.hilti2022(image_size=(size, size * 3 // 4), cameras=None, mode=front, **(slam_kw or {}))
     else:
-        cfg = SlamConfig.tumvi(image_size=(size, size), mode=front)
+        cfg = SlamConfig.tumvi(image_size=(size, size), mode=front, **(slam_kw or {}))
     t = time.perf_counter()
     bcfg = None if not slam else BackendConfig(**{"retrieval": slam != "distance", **(backend_kw or {})})
     res = run(syn.to_sequence(), cfg, flow="classical", progress=progress, backend=bcfg)
@@ -155,6 +156,8 @@ def main() -> None:
     ap.add_argument("--progress", action="store_true")
     ap.add_argument("--backend", action="append", default=[], metavar="FIELD=VALUE",
                     help="a BackendConfig field for the SLAM modes (repeatable), e.g. imu_factors=all")
+    ap.add_argument("--slam", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a SlamConfig field for every mode (repeatable), e.g. relative_pose_mean=estimate")
     ap.add_argument("--pgo-scaling", action="store_true",
                     help="only the BA's cost against the number of keyframes (pcg vs dense Cholesky)")
     args = ap.parse_args()
@@ -162,13 +165,14 @@ def main() -> None:
         sys.path.insert(0, str(ROOT))
         pgo_scaling()
         return
-    backend_kw = {}
-    for kv in args.backend:
-        k, _, v = kv.partition("=")
-        try:
-            backend_kw[k] = ast.literal_eval(v)
-        except (ValueError, SyntaxError):
-            backend_kw[k] = v
+    backend_kw, slam_kw = {}, {}
+    for kv_list, into in ((args.backend, backend_kw), (args.slam, slam_kw)):
+        for kv in kv_list:
+            k, _, v = kv.partition("=")
+            try:
+                into[k] = ast.literal_eval(v)
+            except (ValueError, SyntaxError):
+                into[k] = v
     modes = args.modes.split(",")
     bad = [m for m in modes if m not in MODES]
     if bad:
@@ -200,8 +204,8 @@ def main() -> None:
     log = ROOT / "benchmarks" / "logs" / "issue13" / "bench_slam.jsonl"
     log.parent.mkdir(exist_ok=True)
     for m in modes:
-        r = run_mode(syn, m, args.size, args.progress, args.rig, backend_kw)
-        r.update(backend_kw=backend_kw if "slam" in m else None, traj=args.traj, offset_s=args.offset, duration_s=args.duration, size=args.size, seed=args.seed,
+        r = run_mode(syn, m, args.size, args.progress, args.rig, backend_kw, slam_kw)
+        r.update(backend_kw=backend_kw if "slam" in m else None, slam_kw=slam_kw, traj=args.traj, offset_s=args.offset, duration_s=args.duration, size=args.size, seed=args.seed,
                  path_m=path, lazy=args.lazy, blockage=args.blockage, date=time.strftime("%Y-%m-%d %H:%M"))
         rows.append(r)
         with open(log, "a") as f:

@@ -136,11 +136,13 @@ def relative_pose_factors_to(
     js: jax.Array,
     weight_scale: float = 1e-3,
     damping: float = 0.0,
+    step: bool = True,
 ) -> tuple[jaxlie.SE3, jax.Array, jax.Array]:
     """``relative_pose_factor`` of keyframe ``i`` to each of ``js`` (K,) at once: the edges
     touching i are linearised once, each partner takes its own (BAMF-SLAM converts all of a
-    leaving keyframe's reprojection factors, not only the consecutive pair). Returns ``(T_ij``
-    SE3 (K,), ``cov`` (K, 6, 6), ``m`` (K,))."""
+    leaving keyframe's reprojection factors, not only the consecutive pair). ``step=False``:
+    the mean is the current estimate ``T_w_bi⁻¹ T_w_bj`` (no Gauss-Newton step), the covariance
+    unchanged. Returns ``(T_ij`` SE3 (K,), ``cov`` (K, 6, 6), ``m`` (K,))."""
     touch = edges.valid & (edges.ii != edges.jj) & ((edges.ii == i) | (edges.jj == i))
     t = linearize_edges(rig, state, edges.replace(valid=touch), weight_scale, None)
     T = state.T_w_b.wxyz_xyz
@@ -163,7 +165,7 @@ def relative_pose_factors_to(
         sigma2 = jnp.sum(w * res * res) / jnp.maximum(m - 6, 1).astype(H.dtype)
         cov = sigma2 * jax.scipy.linalg.cho_solve(cf, eye)
         cov = jnp.where(enough, 0.5 * (cov + cov.T), 1e6 * eye)
-        T_ij = jaxlie.SE3(T[i]).inverse() @ jaxlie.SE3(T[j]) @ jaxlie.SE3.exp(jnp.where(enough, dx, 0.0))
+        T_ij = jaxlie.SE3(T[i]).inverse() @ jaxlie.SE3(T[j]) @ jaxlie.SE3.exp(jnp.where(enough & step, dx, 0.0))
         return T_ij.wxyz_xyz, cov, m
 
     T_ij, cov, m = jax.vmap(one)(jnp.asarray(js, jnp.int32))

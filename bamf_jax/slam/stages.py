@@ -374,7 +374,8 @@ def stash_relative_pose(model: SlamModel, st: SlamState, bst: BAState, reproj, f
     jc = jnp.minimum(js, N - 1)
 
     def compute():
-        T_ij, cov, m = relative_pose_factors_to(model.rig, bst, reproj, p, jc, weight_scale)
+        T_ij, cov, m = relative_pose_factors_to(model.rig, bst, reproj, p, jc, weight_scale,
+                                                step=model.cfg.relative_pose_mean == "step")
         return T_ij.wxyz_xyz.astype(fdt()), cov.astype(fdt()), m.astype(jnp.int32)
 
     def skip():

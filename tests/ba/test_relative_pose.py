@@ -54,6 +54,31 @@ def test_relative_pose_covariance_matches_monte_carlo():
     assert int(m[0]) > 100
 
 
+def test_relative_pose_factor_at_the_estimate():
+    """``step=False``: the mean is the current estimate T_w_bi⁻¹ T_w_bj exactly, the covariance
+    that of the stepped factor; the step moves a perturbed estimate towards the truth."""
+    from bamf_jax.ba import relative_pose_factors_to
+
+    rig = scene.make_rig(2)
+    T = scene.poses(3, seed=3)
+    d = scene.true_disps(rig, T, 2)
+    pairs = [(0, j, a, a) for j in (1, 2) for a in range(2)] + [(j, 0, a, a) for j in (1, 2) for a in range(2)]
+    f = scene.edges_for(rig, T, d, pairs)
+    off = jaxlie.SE3.exp(jnp.asarray([0.01, -0.02, 0.005, 0.002, 0.001, -0.003], jnp.float32))
+    Tp = jaxlie.SE3(T.wxyz_xyz.at[1].set((jaxlie.SE3(T.wxyz_xyz[1]) @ off).wxyz_xyz))
+    st = BAState.create(Tp, d)
+    js = jnp.asarray([1, 2])
+    T_s, cov_s, m_s = relative_pose_factors_to(rig, st, f, 0, js)
+    T_e, cov_e, m_e = relative_pose_factors_to(rig, st, f, 0, js, step=False)
+    est = jaxlie.SE3(Tp.wxyz_xyz[0]).inverse() @ jaxlie.SE3(Tp.wxyz_xyz[1])
+    np.testing.assert_allclose(np.asarray(T_e.wxyz_xyz[0]), np.asarray(est.wxyz_xyz), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(cov_e), np.asarray(cov_s), rtol=1e-6)
+    assert np.array_equal(np.asarray(m_e), np.asarray(m_s))
+    truth = jaxlie.SE3(T.wxyz_xyz[0]).inverse() @ jaxlie.SE3(T.wxyz_xyz[1])
+    err = lambda X: float(np.linalg.norm((truth.inverse() @ X).log()))  # noqa: E731
+    assert err(jaxlie.SE3(T_s.wxyz_xyz[0])) < 0.2 * err(est)
+
+
 def _to_gtsam(T: jaxlie.SE3) -> gtsam.Pose3:
     w, x, y, z = np.asarray(T.rotation().wxyz, np.float64)
     return gtsam.Pose3(gtsam.Rot3.Quaternion(w, x, y, z), np.asarray(T.translation(), np.float64))
