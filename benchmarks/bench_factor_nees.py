@@ -10,6 +10,11 @@ estimates), and the predicted standard deviations.
 
     python benchmarks/bench_factor_nees.py --rig tumvi     # the demo sequence (room1, 8 s, 256²)
     python benchmarks/bench_factor_nees.py --rig hilti --duration 30
+    python benchmarks/bench_factor_nees.py --rig tumvi --imu    # + the backend's IMU factors
+
+``--imu`` runs the backend too (no retrieval) and reports the χ² of every IMU preintegration
+factor the keyframe store holds for its final BA, at the store's estimate (the frontend's)
+and at the ground truth (poses, velocities, biases): 15 per factor is calibrated.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=8.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--log", default=None)
+    ap.add_argument("--imu", action="store_true", help="also the chi2 of the backend's IMU factors")
     args = ap.parse_args()
 
     import jax.numpy as jnp
@@ -53,7 +59,28 @@ def main() -> None:
                         duration_s=args.duration, seed=args.seed)
         cfg = SlamConfig.hilti2022(image_size=(256, 192), cameras=None, mode="vio")
     syn = synthesize(sim)
-    res = run(syn.to_sequence(), cfg, flow="classical", progress=False)
+    store = {}
+    backend = None
+    if args.imu:
+        from bamf_jax.backend import Backend, BackendConfig
+
+        backend = BackendConfig(retrieval=False)
+        finish = Backend.finish
+
+        def spy(self, window_records, state):  # the store as the final BA gets it
+            out = finish(self, window_records, state)
+            st = self.store
+            store.update(keys=list(st.keys), links=st.imu_links())
+            return out
+
+        def before_final(self, iters, kind, _run=Backend._run_ba):
+            if kind == "final":
+                st = self.store
+                store.update(T=st.T_w_b.copy(), v=st.v.copy(), b=st.bias.copy())
+            return _run(self, iters, kind)
+
+        Backend.finish, Backend._run_ba = spy, before_final
+    res = run(syn.to_sequence(), cfg, flow="classical", progress=False, backend=backend)
     gt = syn.frame_ground_truth
     est = {int(np.searchsorted(syn.frame_ts_ns, t)): res.keyframes.wxyz_xyz[k] for k, t in enumerate(res.keyframes.ts_ns)}
 
@@ -86,9 +113,37 @@ def main() -> None:
            "run_r_err_median_deg": float(np.median(col("run_r_err_deg"))),
            "sigma_t_median_m": float(np.median(col("sigma_t"))), "sigma_r_median_deg": float(np.median(col("sigma_r_deg"))),
            "date": time.strftime("%Y-%m-%d %H:%M")}
+    if args.imu and store.get("links"):
+        import jax
+
+        from bamf_jax.imu import imu_residual, imu_sqrt_information
+
+        g = jnp.array([0.0, 0.0, -cfg.gravity], jnp.float32)
+        f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+
+        def chi2(pim, Ti, vi, bi, Tj, vj, bj):
+            r = imu_residual(pim, se3(Ti), f32(vi), f32(bi), se3(Tj), f32(vj), f32(bj), g)
+            w = np.asarray(imu_sqrt_information(pim) @ r)
+            return float(w @ w)
+
+        b_gt = lambda k: np.concatenate([gt.bias_acc[k], gt.bias_gyro[k]])  # noqa: E731
+        at_est, at_gt = [], []
+        for i, j, pim in store["links"]:
+            pim = jax.tree.map(jnp.asarray, pim)
+            ki, kj = store["keys"][i], store["keys"][j]
+            at_est.append(chi2(pim, store["T"][i], store["v"][i], store["b"][i], store["T"][j], store["v"][j], store["b"][j]))
+            at_gt.append(chi2(pim, gt.wxyz_xyz[ki], gt.velocity[ki], b_gt(ki), gt.wxyz_xyz[kj], gt.velocity[kj], b_gt(kj)))
+        out["imu_factors"] = len(at_est)
+        out["imu_chi2_at_estimate"] = {"median": float(np.median(at_est)), "min": float(np.min(at_est)),
+                                       "max": float(np.max(at_est))}
+        out["imu_chi2_at_truth"] = {"median": float(np.median(at_gt)), "min": float(np.min(at_gt)), "max": float(np.max(at_gt))}
     print(json.dumps(out, indent=1))
     print(f"\n{len(rows)} factors (median {out['m_median']:.0f} residuals): mean NEES {out['nees_mean']:.0f} "
           f"(median {out['nees_median']:.0f}; calibrated: 6) -> covariance scale {out['cov_scale_for_nees_6']:.0f}")
+    if "imu_factors" in out:
+        e, t = out["imu_chi2_at_estimate"], out["imu_chi2_at_truth"]
+        print(f"{out['imu_factors']} IMU factors (15-dim): chi2 at the frontend's estimate median {e['median']:.0f} "
+              f"({e['min']:.0f}-{e['max']:.0f}), at the ground truth median {t['median']:.0f} ({t['min']:.0f}-{t['max']:.0f})")
     if args.log:
         with open(args.log, "a") as fh:
             fh.write(json.dumps(out) + "\n")
