@@ -199,9 +199,16 @@ class SlamConfig:
         upward cam2): cam0/cam1 front pair, cam3 side-right, cam4 side-left; depth maps on the
         front, left and right views. By role: on the challenge calibration the roles resolve to
         cameras (0, 1, 3, 4), on ``bamf synth --rig hilti2022_4cam`` (upward camera already
-        dropped) to (0, 1, 2, 3)."""
+        dropped) to (0, 1, 2, 3).
+
+        Three fixed priors (the default elsewhere: two): the functional core retires the oldest
+        keyframe *before* inserting a new one, the host frontend it replaced inserted first, so
+        its local BA held one prior more; on this rig's unpaired side cameras that prior
+        matters: 4 cameras, 256×192, exp06 20 s, DIS: frame ATE 3.76 cm with two, 2.99 cm with
+        three (the host frontend: 3.32 cm; TUM-VI room1 20 s at 256²: 2.96 vs 3.09 mm, so the
+        other presets keep two). RESULTS.md, bench_core."""
         base = dict(image_size=(512, 384), camera_roles=("front", "stereo", "right", "left"), depth_cameras=(0, 3, 2),
-                    stereo_pairs=((0, 1),), keyframe_thresh=3.0)
+                    stereo_pairs=((0, 1),), keyframe_thresh=3.0, fixed_priors=3)
         return cls(**{**cls._vo_thresholds(base, kw, 512), **kw})
 
     def with_cameras(self, cameras: tuple[int, ...]) -> "SlamConfig":
