@@ -223,13 +223,12 @@ def main() -> None:
         print(f"| {r['mode']} | {100 * r['ate_m']:.2f} cm | {100 * r['ate_kf_m']:.2f} cm | {100 * r['final_err_m']:.2f} cm | "
               f"{r['keyframes']} | {loops} | {bs:.1f} | {r['wall_s']:.0f} |{hs}")
     for r in rows:  # an appearance loop's pair was not a frame-distance candidate: its induced flow
-        app = [d for *_, det, d in r.get("loops_detail", []) if det == "appearance"]  # was over the threshold
-        if app:
-            fin = np.array([d for d in app if np.isfinite(d)])
-            print(f"{r['mode']}: {len(app)} loops found by appearance only; their frame distance at detection "
-                  f"{'min %.1f, median %.1f grid px' % (fin.min(), np.median(fin)) if len(fin) else 'none finite'}"
-                  f"{f' ({len(app) - len(fin)} not measurable: under half the grid reprojects)' if len(fin) < len(app) else ''}"
-                  f", threshold {r['frame_distance_threshold_px']:.1f}")
+        app = np.array([d for *_, det, d in r.get("loops_detail", []) if det == "appearance"])  # was over the threshold
+        if len(app):
+            blind = app >= 500.0  # frame_distances: 1000 for a direction where under min_valid of the grid reprojects
+            print(f"{r['mode']}: {len(app)} loops found by appearance only; their frame distance at detection: min "
+                  f"{app.min():.1f} grid px (threshold {r['frame_distance_threshold_px']:.1f}), {int(blind.sum())} with under "
+                  f"half the grid reprojecting in at least one direction")
     base = {r["mode"]: r for r in rows}
     for odo, sl in (("vo", "vo-slam"), ("vio", "slam"), ("vo", "vo-slam-dist"), ("vio", "slam-dist"),
                     ("vo-slam-dist", "vo-slam"), ("slam-dist", "slam")):
