@@ -58,7 +58,6 @@ class Loop:
     edges: dict  # ii/jj as keys (not indices), ca, cb, target, weight
     detector: str = "frame_distance"  # or "appearance"
     score: float = float("nan")  # the normalised BoW score (appearance loops)
-    m: int = 0  # weighted residuals of its edges
 
 
 @jax.jit
@@ -283,7 +282,7 @@ class Backend:
             keys = np.array([st.keys[a], st.keys[b]])
             self.loops.append(Loop(st.keys[a], st.keys[b], dist, confident, ref["median_px"], d2, ref["T_ab"], ref["cov"],
                                    ref["sigma2"], dict(ii=keys[ii], jj=keys[jj], ca=ca, cb=cb, target=corr.target,
-                                                       weight=corr.weight), detector, score, int(ref["m"])))
+                                                       weight=corr.weight), detector, score))
             return True
         finally:
             self.timing["verification"] += time.perf_counter() - t0

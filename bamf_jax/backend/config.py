@@ -87,9 +87,11 @@ class BackendConfig:
     """VIO: which IMU preintegration factors between consecutive stored keyframes enter the
     semi-pose-graph BA: "all" (velocities and biases free); "gaps" (default: only on links the
     frontend left without a relative-pose factor, a camera blackout, so the graph stays one
-    piece; velocities and biases held at the frontend's); "none". Measured: "all" moves the estimate away from the frontend's (8 s demo
-    0.40 → 0.69 cm ATE), because the relative-pose factors are overconfident (σ̂²H⁻¹, depths
-    held) and were fitted jointly with the same IMU data in the window."""
+    piece; velocities and biases held at the frontend's); "none". Measured: "all" moves the
+    estimate away from the frontend's (8 s demo 0.40 → 0.69 cm ATE; 0.49 cm with
+    ``factor_cov_scale`` 100): the IMU factors are calibrated (χ² at the ground truth median 18
+    per 15-dim factor) but the frontend's estimate, vision-dominated, violates them (median 57),
+    so taking them all re-balances a good estimate (``benchmarks/bench_factor_nees.py --imu``)."""
     imu_bridge_sigmas: tuple[float, float, float] = (0.1, 0.05, 0.005)
     """VIO: (velocity m/s, accelerometer bias m/s², gyroscope bias rad/s) standard deviations of
     the state behind an IMU-predicted chain link in the χ² gate, where the frontend left no

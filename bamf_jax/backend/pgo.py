@@ -11,8 +11,9 @@ edges (the others are held and cost nothing: their Schur terms are exactly zero)
 * VIO: a prior on each keyframe's roll and pitch (information λ(I − u uᵀ) on the rotation,
   u the gravity axis in the body frame), so a loop corrects yaw and position only; and the
   IMU preintegration factors between consecutive stored keyframes that have them (after the
-  IMU initialisation), with every stored keyframe's velocity and biases free (the metric
-  scale is fixed: it is 1 after the initialisation).
+  IMU initialisation) that the caller passes (``BackendConfig.imu_factors``), with the
+  velocities and biases they touch free or held (``hold_motion``); the metric scale is fixed
+  (it is 1 after the initialisation).
 
 Gauge: the oldest stored keyframe's pose is fixed. One ``ba.solve`` call: the depths of the
 loop edges eliminated by the Schur complement, the reduced 6K × 6K system solved by

@@ -49,10 +49,7 @@ def check_run_folder(out, *, resume: bool, overwrite: bool, protect: tuple = ())
     removes another run's files, once every other check has passed)."""
     from bamf_jax.io._atomic import check_output_dir
 
-    if resume:
-        check_output_dir(out, overwrite=True, option="OUT")
-        return
-    check_output_dir(out, overwrite=overwrite, option="OUT", protect=protect)
+    check_output_dir(out, overwrite=overwrite or resume, option="OUT", protect=() if resume else protect)
 
 
 def run(args: argparse.Namespace) -> int:
