@@ -65,21 +65,15 @@ def main() -> None:
         from bamf_jax.backend import Backend, BackendConfig
 
         backend = BackendConfig(retrieval=False)
-        finish = Backend.finish
 
-        def spy(self, window_records, state):  # the store as the final BA gets it
-            out = finish(self, window_records, state)
-            st = self.store
-            store.update(keys=list(st.keys), links=st.imu_links())
-            return out
-
-        def before_final(self, iters, kind, _run=Backend._run_ba):
+        def before_final(self, iters, kind, _run=Backend._run_ba):  # the store as the final BA gets it
             if kind == "final":
                 st = self.store
-                store.update(T=st.T_w_b.copy(), v=st.v.copy(), b=st.bias.copy())
+                store.update(keys=list(st.keys), links=st.imu_links(), T=st.T_w_b.copy(), v=st.v.copy(),
+                             b=st.bias.copy())
             return _run(self, iters, kind)
 
-        Backend.finish, Backend._run_ba = spy, before_final
+        Backend._run_ba = before_final
     res = run(syn.to_sequence(), cfg, flow="classical", progress=False, backend=backend)
     gt = syn.frame_ground_truth
     est = {int(np.searchsorted(syn.frame_ts_ns, t)): res.keyframes.wxyz_xyz[k] for k, t in enumerate(res.keyframes.ts_ns)}

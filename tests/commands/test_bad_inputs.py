@@ -401,9 +401,10 @@ def test_convert_onto_a_folder_or_an_existing_file(tmp_path, capsys):
 
 
 def test_train_checks_its_out_first(tmp_path, capsys):
-    """``bamf train OUT``: a file, another run's folder without --overwrite, a folder that holds
-    a training run without --resume, and an unwritable place all fail before any work; nothing
-    of OUT is touched."""
+    """``bamf train OUT``: a file, another run's folder (with or without a checkpoint) without
+    --overwrite, --resume without a checkpoint, a bad option with --overwrite, and --overwrite
+    of a folder that holds the clip cache all fail before any work; nothing of OUT is touched
+    (the unwritable place is ``check_output_dir``'s, tested with ``run`` above)."""
     f = tmp_path / "file"
     f.write_text("keep")
     code, err = _cli(["train", f, "--steps", "1"], capsys)
@@ -415,6 +416,12 @@ def test_train_checks_its_out_first(tmp_path, capsys):
     code, err = _cli(["train", other, "--steps", "1"], capsys)
     assert code == 2
     _one_line_error(err, "train", r"OUT .*other: folder exists and is not empty \(pass --overwrite")
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "checkpoint.msgpack").write_bytes(b"a previous run")
+    code, err = _cli(["train", run_dir, "--steps", "1"], capsys)
+    assert code == 2 and (run_dir / "checkpoint.msgpack").read_bytes() == b"a previous run"
+    _one_line_error(err, "train", r"OUT .*run: folder exists and is not empty \(pass --overwrite")
     code, err = _cli(["train", other, "--steps", "1", "--resume"], capsys)
     assert code == 2
     _one_line_error(err, "train", r"--resume: .*other has no checkpoint\.msgpack")

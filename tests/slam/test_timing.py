@@ -29,9 +29,9 @@ def test_split_needs_chunks_that_separate_the_two():
 
 
 def test_split_keeps_times_non_negative():
-    # Keyframes cost 10 ms more than other frames' 10 ms in truth, but chunk noise makes the
-    # unconstrained fit of the other frames negative: it is clamped to 0 and the keyframe time
-    # is the fit of the keyframe column alone.
+    # Chunk times whose unconstrained fit gives the other frames a negative time (as noisy
+    # chunks of mostly keyframes can): it is clamped to 0 and the keyframe time is the fit of
+    # the keyframe column alone.
     chunks = [(0.20, 10, 6), (0.31, 15, 1), (0.15, 8, 8), (0.26, 13, 3)]
     A = np.array([[k, o] for _, k, o in chunks], float)
     b = np.array([t for t, _, _ in chunks])
