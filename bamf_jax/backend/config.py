@@ -44,7 +44,7 @@ class BackendConfig:
     this. σ̂²H⁻¹ treats every pixel of the dense flow as an independent measurement; against
     ground truth (``benchmarks/bench_factor_nees.py``) the frontend's factors have a mean NEES
     of 701 (TUM-VI rig, 256², m ≈ 7200 residuals) and about 1010 (Hilti 4 cameras, 256×192,
-    m ≈ 8000) where 6 is calibrated, i.e. they are 117–168× overconfident. Scaling every vision
+    m ≈ 8000) where 6 is calibrated, i.e. they are 117–169× overconfident. Scaling every vision
     factor alike moves no optimum in VO; in VIO it changes their weight against the IMU factors
     and the roll/pitch prior. Measured with 100 (RESULTS.md, bench_slam "factor calibration"):
     the 8 s demo 0.41 → 0.37 cm, but Hilti exp06 140 s 3.28 → 3.39 cm ("gaps") and 3.16 → 3.22 cm
