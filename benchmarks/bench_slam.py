@@ -91,6 +91,36 @@ def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi", back
     return out
 
 
+def capture_final_ba(path: str, syn) -> None:
+    """Hook the backend so that its final BA first pickles what it optimises (store, loops, config,
+    rig) with the exact ground truth of every frame, atomically, to ``path``."""
+    import os
+    import pickle
+
+    import jax
+
+    from bamf_jax.backend import Backend
+
+    def before_final(self, iters, kind, _run=Backend._run_ba):
+        if kind == "final":
+            st = self.store
+            gt = syn.frame_ground_truth
+            blob = dict(keys=list(st.keys), T=st.T_w_b.copy(), v=st.v.copy(), bias=st.bias.copy(),
+                        disps=st.disps.copy(), factors=list(st.factors),
+                        imu=[None if m is None else (jax.tree.map(np.asarray, m[0]), m[1]) for m in st.imu],
+                        loops=[{k: getattr(lp, k) for k in lp.__dataclass_fields__} for lp in self.loops],
+                        cfg=self.cfg, rig=jax.tree.map(np.asarray, self.rig), inertial=self.inertial,
+                        gravity=self.gravity, gt=dict(T=gt.wxyz_xyz, v=gt.velocity, ba=gt.bias_acc, bg=gt.bias_gyro),
+                        ts_ns=np.asarray(syn.frame_ts_ns), calls=list(self.calls))
+            tmp = path + ".tmp"
+            with open(tmp, "wb") as f:
+                pickle.dump(blob, f)
+            os.replace(tmp, path)
+        return _run(self, iters, kind)
+
+    Backend._run_ba = before_final
+
+
 def pgo_scaling(sizes=(128, 256, 512, 1024), iters: int = 4) -> None:
     """Seconds per semi-pose-graph BA call (compiled; median of 3) against the number of keyframes,
     conjugate gradients vs the dense Cholesky, on a synthetic pose graph: a circling chain with
@@ -158,6 +188,9 @@ def main() -> None:
                     help="a BackendConfig field for the SLAM modes (repeatable), e.g. imu_factors=all")
     ap.add_argument("--slam", action="append", default=[], metavar="FIELD=VALUE",
                     help="a SlamConfig field for every mode (repeatable), e.g. relative_pose_mean=estimate")
+    ap.add_argument("--capture", default=None, metavar="PATH",
+                    help="pickle the keyframe store, loops and ground truth as the final BA of the (last) SLAM mode "
+                         "gets them, for offline replays of the backend (benchmarks/bench_pgo_replay.py)")
     ap.add_argument("--pgo-scaling", action="store_true",
                     help="only the BA's cost against the number of keyframes (pcg vs dense Cholesky)")
     args = ap.parse_args()
@@ -200,6 +233,8 @@ def main() -> None:
                                    trajectory_offset_s=args.offset, duration_s=args.duration, seed=args.seed,
                                    **extra), render=not args.lazy)
     path = float(np.sum(np.linalg.norm(np.diff(syn.frame_ground_truth.wxyz_xyz[:, 4:], axis=0), axis=1)))
+    if args.capture:
+        capture_final_ba(args.capture, syn)
     rows = []
     log = ROOT / "benchmarks" / "logs" / "issue13" / "bench_slam.jsonl"
     log.parent.mkdir(exist_ok=True)
