@@ -92,8 +92,10 @@ def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi", back
 
 
 def capture_final_ba(path: str, syn) -> None:
-    """Hook the backend so that its final BA first pickles what it optimises (store, loops, config,
-    rig) with the exact ground truth of every frame, atomically, to ``path``."""
+    """Hook the backend so that its ``finish`` first pickles what the final optimisation gets (the
+    store with the window's keyframes added, how many those are, the loops, config and rig) with
+    the exact ground truth of every frame, atomically, to ``path``."""
+    import copy
     import os
     import pickle
 
@@ -101,24 +103,27 @@ def capture_final_ba(path: str, syn) -> None:
 
     from bamf_jax.backend import Backend
 
-    def before_final(self, iters, kind, _run=Backend._run_ba):
-        if kind == "final":
-            st = self.store
-            gt = syn.frame_ground_truth
-            blob = dict(keys=list(st.keys), T=st.T_w_b.copy(), v=st.v.copy(), bias=st.bias.copy(),
-                        disps=st.disps.copy(), factors=list(st.factors),
-                        imu=[None if m is None else (jax.tree.map(np.asarray, m[0]), m[1]) for m in st.imu],
-                        loops=[{k: getattr(lp, k) for k in lp.__dataclass_fields__} for lp in self.loops],
-                        cfg=self.cfg, rig=jax.tree.map(np.asarray, self.rig), inertial=self.inertial,
-                        gravity=self.gravity, gt=dict(T=gt.wxyz_xyz, v=gt.velocity, ba=gt.bias_acc, bg=gt.bias_gyro),
-                        ts_ns=np.asarray(syn.frame_ts_ns), calls=list(self.calls))
-            tmp = path + ".tmp"
-            with open(tmp, "wb") as f:
-                pickle.dump(blob, f)
-            os.replace(tmp, path)
-        return _run(self, iters, kind)
+    def finish(self, window_records, state, _finish=Backend.finish):
+        st = copy.deepcopy(self.store)
+        st.features = []  # retrieval is not replayed
+        st.sync(self._world(state))
+        for r in window_records:
+            st.add(r)
+        gt = syn.frame_ground_truth
+        blob = dict(keys=list(st.keys), n_window=len(window_records), T=st.T_w_b.copy(), v=st.v.copy(),
+                    bias=st.bias.copy(), disps=st.disps.copy(), factors=list(st.factors),
+                    imu=[None if m is None else (jax.tree.map(np.asarray, m[0]), m[1]) for m in st.imu],
+                    loops=[{k: getattr(lp, k) for k in lp.__dataclass_fields__} for lp in self.loops],
+                    cfg=self.cfg, rig=jax.tree.map(np.asarray, self.rig), inertial=self.inertial,
+                    gravity=self.gravity, gt=dict(T=gt.wxyz_xyz, v=gt.velocity, ba=gt.bias_acc, bg=gt.bias_gyro),
+                    ts_ns=np.asarray(syn.frame_ts_ns), calls=list(self.calls))
+        tmp = path + ".tmp"
+        with open(tmp, "wb") as f:
+            pickle.dump(blob, f)
+        os.replace(tmp, path)
+        return _finish(self, window_records, state)
 
-    Backend._run_ba = before_final
+    Backend.finish = finish
 
 
 def pgo_scaling(sizes=(128, 256, 512, 1024), iters: int = 4) -> None:

@@ -17,8 +17,8 @@ link without a factor, a camera blackout, is bridged by the IMU's prediction). A
 loop, or every ``every`` keyframes, runs the semi-pose-graph BA (``pgo``; with the IMU factors
 between stored keyframes in VIO); the frontend's window then moves rigidly with the correction
 of the newest stored keyframe (``slam.gauge.apply_gauge``), so tracking continues in the
-corrected world. ``finish`` adds the keyframes still in the window and runs the final global
-optimisation (the paper's last step).
+corrected world. ``finish`` runs the final global optimisation (the paper's last step) and adds
+the keyframes still in the window, moved with it like the window during the run.
 
 Rejected candidates are counted by reason (``stats["loops_rejected"]``; appearance ones
 prefixed ``appearance/``), never used.
@@ -365,28 +365,45 @@ class Backend:
         self._since_ba = 0
         self._pending_loops = 0
 
-    def _optimize_and_move(self, state, kind: str):
-        st = self.store
-        before = st.T_w_b[-1].copy()
-        self._run_ba(self.cfg.iters, kind)
-        after = st.T_w_b[-1]
-        R_b, R_a = G.quat_to_matrix(before[:4]), G.quat_to_matrix(after[:4])
-        R = R_a @ R_b.T
+    def _correction(self, before: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(R, t): the rigid correction that took the newest stored keyframe from ``before`` to
+        its pose now (yaw only in VIO: roll and pitch are observed); the frontend's window, which
+        is not in the store, moves with it."""
+        after = self.store.T_w_b[-1]
+        R = G.quat_to_matrix(after[:4]) @ G.quat_to_matrix(before[:4]).T
         if self.inertial:
             R = _yaw_only(R)
-        t = after[4:] - R @ before[4:]
+        return R, after[4:] - R @ before[4:]
+
+    def _optimize_and_move(self, state, kind: str):
+        before = self.store.T_w_b[-1].copy()
+        self._run_ba(self.cfg.iters, kind)
+        R, t = self._correction(before)
         state = _apply_correction(state, jnp.asarray(G.matrix_to_quat(R), state.T_w_b.dtype),
                                   jnp.asarray(t, state.T_w_b.dtype))
         self.store.set_world(self._world(state))
         return state
 
     def finish(self, window_records: list[dict], state) -> None:
-        """The keyframes still in the window join the store; the final global optimisation."""
+        """The final global optimisation over the stored keyframes; then the keyframes still in
+        the window join the store, moved rigidly with the newest stored keyframe's correction,
+        as after every backend call during the run. They are not variables of the final BA: their
+        relative-pose factors are made when they leave the window, so in the store they would be
+        linked to each other only through the IMU factors of the "gaps" (velocities held), and the
+        BA let them drift: on a 30 s room1 capture (``benchmarks/bench_pgo_replay.py``) the last
+        keyframe went from 1.7 to 6.1 cm off and the keyframe ATE from 1.35 to 1.88 cm; moved
+        rigidly, 1.42 cm. They were just optimised by the frontend's local BA with every
+        reprojection factor, the best estimate of their shape there is."""
         self.store.sync(self._world(state))
+        m = len(self.store)
+        if m > 1:
+            before = self.store.T_w_b[-1].copy()
+            self._run_ba(self.cfg.final_iters, "final")
+            R, t = self._correction(before)
         for r in window_records:
             self.store.add(r, self._features(r))
-        if len(self.store) > 1:
-            self._run_ba(self.cfg.final_iters, "final")
+        if m > 1 and len(self.store) > m:
+            self.store.move_entries(m, R, t)
         self.peak_store_bytes = max(self.peak_store_bytes, self.store.nbytes())
 
     # ------------------------------------------------------------------ outputs

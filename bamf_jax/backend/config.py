@@ -27,8 +27,14 @@ class BackendConfig:
     """Candidates verified per new keyframe (lowest induced flow first)."""
     nms: int = 3
     """Skip a candidate (a, b) within ``nms`` keyframes of an accepted loop in both indices."""
-    min_confident: float = 0.3
-    """Verification 1: fraction of the grid (inside the lens) with loop-edge confidence > 0.5."""
+    min_confident: float = 0.5
+    """Verification 1: fraction of the grid (inside the lens, every depth camera) with loop-edge
+    confidence > 0.5. Measured against the truth on Hilti exp06 (4 cameras, 140 s; ``benchmarks/
+    bench_pgo_replay.py``): the error of a loop's relative pose correlates with a low fraction
+    (−0.51); at 0.3 the 146 accepted loops had a median error of 1.4 cm, worse than the odometry
+    chain between their keyframes (1.1 cm), and took the final keyframe ATE from 2.72 (without
+    loops) to 2.92 cm; keeping the 39 loops at ≥ 0.5 gives 2.73 cm. On the TUM-VI rig every
+    accepted loop was above 0.5 (median 0.77)."""
     max_residual_px: float = 0.5
     """Verification 2 (grid px, not scaled: the flow's accuracy is a fraction of a full-resolution
     pixel at any width): median reprojection residual of the confident pixels after the loop's

@@ -167,6 +167,13 @@ class KeyframeStore:
     def set_poses(self, T: np.ndarray) -> None:
         self._T[: len(self)] = T
 
+    def move_entries(self, start: int, R: np.ndarray, t: np.ndarray) -> None:
+        """A rigid correction (x ↦ R x + t) of the entries from ``start`` on: poses and velocities."""
+        n = len(self)
+        for k in range(start, n):
+            self._T[k] = G.correct_pose(self._T[k], 1.0, R, t)
+        self._v[start:n] = self._v[start:n] @ R.T
+
     def set_motion(self, v: np.ndarray, bias: np.ndarray) -> None:
         self._v[: len(self)] = v
         self._bias[: len(self)] = bias

@@ -284,3 +284,46 @@ def test_factor_cov_scale_inflates_every_dense_flow_factor_alike():
         np.testing.assert_allclose(cov100, 100.0 * cov1)
     np.testing.assert_allclose(e1["weight"], 4.0)  # 1 / σ̂² = 1 / 0.25
     np.testing.assert_allclose(e100["weight"], 0.04)
+
+
+@pytest.mark.parametrize("inertial", [False, True])
+def test_finish_moves_the_window_rigidly_with_the_newest_stored_keyframe(inertial):
+    """The final BA optimises the stored keyframes; the keyframes still in the window (no
+    relative-pose factors among themselves yet) follow the newest stored one's correction
+    rigidly (yaw only in VIO), whatever factors older keyframes hold to them."""
+    from types import SimpleNamespace
+
+    from bamf_jax.backend import Backend, BackendConfig
+    from tests.backend import twin_scene as TS
+
+    truth, v, links, rel, _ = _imu_gap_problem()
+    yaw = _exp([0.3, -0.2, 0.1, 0.0, 0.0, 0.25])  # the whole tail off by one rigid (yaw) motion
+    off = yaw if inertial else L._compose(yaw, _exp([0, 0, 0, 0.05, -0.04, 0]))
+    start = np.stack([truth[0]] + [L._compose(off, truth[k]) for k in range(1, 12)])
+    bk = Backend(BackendConfig(retrieval=False, imu_factors="none"), TS.build_rig(), 1, 8, 8, inertial=inertial)
+    h, w = bk.store.h, bk.store.w
+    R_off = G.quat_to_matrix(off[:4])
+
+    def record(k):
+        T_ij = L._compose(L._inverse(truth[k]), truth[k + 1]) if k < 11 else truth[0]
+        if k == 7:  # a factor of the newest stored keyframe to a window member, and a wrong one
+            T_ij = L._compose(T_ij, _exp([0.2, 0.0, 0.0, 0.0, 0.0, 0.1]))
+        return {"key": k, "T_w_b": start[k], "v": R_off @ v[k], "bias": np.zeros(6), "disps": np.ones((1, h, w)),
+                "conf": np.ones((1, h, w)), "images": np.zeros((bk.store.cams, bk.store.H, bk.store.W), np.uint8),
+                "gauge_scale": 1.0, "gauge_R": np.array([1.0, 0, 0, 0]), "gauge_t": np.zeros(3),
+                "rel_valid": np.array([k < 11]), "rel_key_j": np.array([k + 1]), "rel_T": T_ij[None],
+                "rel_cov": np.diag([1e-6] * 6)[None], "rel_m": np.array([1000]),
+                "pim": links[min(k, 10)][2], "pim_valid": False, "pim_key_j": k + 1}
+
+    for k in range(8):
+        bk.store.add(record(k))
+    state = SimpleNamespace(gauge_scale=1.0, gauge_R=np.array([1.0, 0, 0, 0]), gauge_t=np.zeros(3))
+    bk.finish([record(k) for k in range(8, 12)], state)
+    assert bk.calls[-1]["kind"] == "final" and bk.calls[-1]["keyframes"] == 8  # the window is no variable
+    P = bk.poses()
+    for k in range(12):  # stored: back on the truth; the window: moved with keyframe 7, so there too
+        np.testing.assert_allclose(P[k][4:], truth[k][4:], atol=2e-3, err_msg=f"keyframe {k}")
+    for k in range(8, 12):  # its shape as the frontend left it (to float32 rounding of the correction)
+        np.testing.assert_allclose(L._compose(L._inverse(P[8]), P[k]), L._compose(L._inverse(start[8]), start[k]),
+                                   atol=1e-6)
+    np.testing.assert_allclose(bk.store.v[8:], v[8:], atol=2e-3)
