@@ -103,20 +103,19 @@ def _non_keyframe(model, params, st, fr, feats_new, flow):
 
 
 def _phases(model, params, st, first):
-    """The BA phases of a keyframe, as a three-step ``scan`` so that the BA program is compiled
-    once (and stays differentiable): 0 tracking → ``check_tracking``; 1 local BA → ``cull`` →
-    ``imu_init``; 2 local BA again, only when phase 1 initialised the IMU. The first keyframe
-    runs phase 0 only (its stereo depths; its pose is the gauge)."""
+    """The BA phases of a keyframe: tracking (its own BA program, with the new keyframe's edges
+    only) → ``check_tracking``; then local BA as a two-step ``scan`` so that its program is
+    compiled once (and stays differentiable): 0 local BA → ``cull`` → ``imu_init``; 1 local BA
+    again, only when step 0 initialised the IMU. The first keyframe is tracked only (its stereo
+    depths; its pose is the gauge)."""
+    st, tstatus = stages.optimize(model, params, st, track=True)
+    st = jax.lax.cond(first, lambda s: s, lambda s: stages.check_tracking(model, s, tstatus), st)
 
     def body(carry, p):
-        st, did, cull_rec, code, tstatus = carry
-        run = (p == 0) | ((p == 1) & ~first) | ((p == 2) & did)
-        st, status = jax.lax.cond(run, lambda s: stages.optimize(model, params, s, track=p == 0),
-                                  lambda s: (s, jnp.zeros((), jnp.int32)), st)
-
-        def after_track(st):
-            st = jax.lax.cond(first, lambda s: s, lambda s: stages.check_tracking(model, s, status), st)
-            return st, jnp.zeros((), bool), cull_rec, code, status
+        st, did, cull_rec, code = carry
+        run = ((p == 0) & ~first) | ((p == 1) & did)
+        st, _ = jax.lax.cond(run, lambda s: stages.optimize(model, params, s, track=False),
+                             lambda s: (s, jnp.zeros((), jnp.int32)), st)
 
         def after_local(st):
             st, rec = stages.cull(model, st)
@@ -124,16 +123,15 @@ def _phases(model, params, st, first):
                 st, ok, c = stages.imu_init(model, st)
             else:
                 ok, c = jnp.zeros((), bool), jnp.full((), -1, jnp.int32)
-            return st, ok, rec, c, tstatus
+            return st, ok, rec, c
 
         def nothing(st):
-            return st, jnp.zeros((), bool), cull_rec, code, tstatus
+            return st, jnp.zeros((), bool), cull_rec, code
 
-        branch = jnp.where(p == 0, 0, jnp.where((p == 1) & ~first, 1, 2))
-        return jax.lax.switch(branch, (after_track, after_local, nothing), st), None
+        return jax.lax.cond((p == 0) & ~first, after_local, nothing, st), None
 
-    init = (st, jnp.zeros((), bool), _no_cull(), jnp.full((), -1, jnp.int32), jnp.zeros((), jnp.int32))
-    (st, _, cull_rec, code, tstatus), _ = jax.lax.scan(body, init, jnp.arange(3))
+    init = (st, jnp.zeros((), bool), _no_cull(), jnp.full((), -1, jnp.int32))
+    (st, _, cull_rec, code), _ = jax.lax.scan(body, init, jnp.arange(2))
     return st, cull_rec, code, tstatus
 
 

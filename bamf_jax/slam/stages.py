@@ -42,10 +42,15 @@ def _set(x, p, value):
     return x.at[p].set(jnp.asarray(value, x.dtype))
 
 
-def ba_config(model: SlamModel) -> BAConfig:
+def ba_config(model: SlamModel, E: int | None = None) -> BAConfig:
+    """The window BA's settings; ``E``: its edge capacity (default local BA's), which bounds the
+    Schur complement's edge pairs."""
     cfg = model.cfg
+    pairs = model.dims.pair_capacity
+    if E is not None and pairs is not None:
+        pairs = min(pairs, E * E)
     return BAConfig(iters=cfg.local_iters, inertial=model.vio, weight_scale=(cfg.stride / cfg.pixel_sigma) ** 2,
-                    huber_delta=cfg.huber_px, robust=cfg.robust, pair_capacity=model.dims.pair_capacity)
+                    huber_delta=cfg.huber_px, robust=cfg.robust, pair_capacity=pairs)
 
 
 def window_view(st: SlamState) -> KeyframeView:
@@ -235,8 +240,8 @@ def retire(model: SlamModel, st: SlamState) -> tuple[SlamState, Retired]:
 # BA problems
 # ------------------------------------------------------------------------------------------
 def window_masks(model: SlamModel, st: SlamState, track):
-    """(pose_free, disp_free, motion_fixed, scale_fixed) over window positions; ``track`` may be
-    traced (one compiled BA program serves tracking and local BA).
+    """(pose_free, disp_free, motion_fixed, scale_fixed) over window positions (``track`` may be
+    traced).
 
     Tracking frees only the newest keyframe; local BA the last ``window`` ones, the older ones
     are fixed priors. While the sequence's first keyframe is in the window (nothing retired) its
@@ -286,9 +291,9 @@ def imu_factors(model: SlamModel, st: SlamState) -> ImuFactors:
                       gravity_w=jnp.array([0.0, 0.0, -model.cfg.gravity], fdt()))
 
 
-def optimize(model: SlamModel, params, st: SlamState, track):
+def optimize(model: SlamModel, params, st: SlamState, track: bool):
     """Tracking (``track``: window 1) or local BA -> (state, BA status bits of every call);
-    ``track`` may be traced.
+    ``track`` is static: each is its own BA program.
 
     ``max(1, iters // local_iters) · rounds`` provider/BA alternations (RFT: a network update at
     the current reprojection before each BA call; DIS and the oracle answer from their cache or
@@ -296,24 +301,25 @@ def optimize(model: SlamModel, params, st: SlamState, track):
     maps get their confidence (the best weight of the edges leaving them) and information, and
     local BA stashes the relative-pose factor of its oldest free keyframe to its successor.
 
-    One program for both (``track`` traced): XLA compiles every call site of the BA anew, and
-    the step's compile time on a CPU is dominated by it. Tracking then pads to the local-BA edge
-    capacity; the Schur complement's cost stays linear in the edges (``pair_capacity``)."""
+    Tracking has its own edge capacity (``Dims.E_track``: the new keyframe's edges only, 10
+    instead of 96 on the TUM-VI rig), so its BA costs a fraction of local BA's; the price is a
+    second BA program to compile (XLA compiles every call site anew). The Schur complement's
+    cost stays linear in the edges (``pair_capacity``)."""
     cfg, dims = model.cfg, model.dims
-    track = jnp.asarray(track, bool)
-    E = dims.E
+    track = bool(track)
+    E = dims.E_track if track else dims.E
     free, disp_free, motion_fixed, scale_fixed = window_masks(model, st, track)
     rows, valid, dropped = select_edges(model, st, free, disp_free, track, E)
     rc = jnp.minimum(rows, dims.T - 1)
     ii, jj, ca, cb = model.tmpl_ii[rc], model.tmpl_jj[rc], model.tmpl_ca[rc], model.tmpl_cb[rc]
-    bcfg = ba_config(model)
+    bcfg = ba_config(model, E)
     bst = BAState(T_w_b=jaxlie.SE3(st.T_w_b), v=st.v, bias=st.bias, disps=st.disps, scale=st.scale, pose_fixed=~free,
                   motion_fixed=motion_fixed, disp_fixed=~disp_free, scale_fixed=scale_fixed)
     imu = imu_factors(model, st) if model.vio else None
     win = window_view(st)
     calls_track = max(1, cfg.track_iters // cfg.local_iters) * cfg.rounds
     calls_local = cfg.rounds
-    calls = jnp.where(track, calls_track, calls_local)
+    calls = calls_track if track else calls_local
     conf_scale = params.get("conf_scale") if isinstance(params, dict) else None
     conf_scale = jnp.ones((dims.num_cameras,), fdt()) if conf_scale is None else conf_scale
     zero_w = jnp.zeros((E, dims.h, dims.w, 2), fdt())
@@ -342,7 +348,7 @@ def optimize(model: SlamModel, params, st: SlamState, track):
         return jax.lax.cond(k < calls, one, lambda c: c, carry), None
 
     init = (bst, st.edges, st.edge_has, (zero_w, zero_w), jnp.zeros_like(st.disps), jnp.zeros((), jnp.int32))
-    (bst, edges, has, (target, weight), info, status), _ = jax.lax.scan(body, init, jnp.arange(max(calls_track, calls_local)))
+    (bst, edges, has, (target, weight), info, status), _ = jax.lax.scan(body, init, jnp.arange(calls))
     reproj = ReprojFactors(ii=ii, jj=jj, ca=ca, cb=cb, target=target, weight=weight, valid=valid)
     w0 = weight[..., 0]
     src = jnp.where(valid & disp_free[ii], ii, dims.N)
@@ -357,7 +363,8 @@ def optimize(model: SlamModel, params, st: SlamState, track):
     st = _count(st, "ba_non_finite", (status & int(Status.NON_FINITE)) != 0)
     st = _count(st, "flow_non_finite", (status & NONFINITE_FLOW) != 0)
     status = status & ~NONFINITE_FLOW
-    st = jax.lax.cond(track, lambda s: s, lambda s: stash_relative_pose(model, s, bst, reproj, free, bcfg.weight_scale), st)
+    if not track:
+        st = stash_relative_pose(model, st, bst, reproj, free, bcfg.weight_scale)
     return st, status
 
 
