@@ -49,6 +49,11 @@ def _run(root: Path, case: str, duration: float, extra: list[str]) -> dict:
     return lines[-1]
 
 
+def _head() -> str:
+    out = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    return out.stdout.strip()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--case", action="append", default=None, help="bench_vio case (repeatable)")
@@ -67,6 +72,10 @@ def main() -> None:
             "case": case, "duration_s": args.duration, "frames": new["frames"],
             "fps_old": old["fps"], "fps_new": new["fps"], "fps_ratio": new["fps"] / old["fps"],
             "fps_new_steady": steady, "fps_ratio_steady": None if steady is None else steady / old["fps"],
+            # an old revision that is the core too has a steady state of its own (the host frontend has none)
+            "fps_old_steady": old.get("fps_after_first_chunk"),
+            "fps_ratio_steady_both": None if not (steady and old.get("fps_after_first_chunk")) else
+            steady / old["fps_after_first_chunk"], "old": args.old, "commit": _head(),
             "ate_old_m": old["ate_m"], "ate_new_m": new["ate_m"], "ate_ratio": new["ate_m"] / old["ate_m"],
             "ate_kf_old_m": old["ate_kf_m"], "ate_kf_new_m": new["ate_kf_m"],
             "keyframes_old": old["keyframes"], "keyframes_new": new["keyframes"],
