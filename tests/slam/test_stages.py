@@ -91,6 +91,33 @@ def test_window_masks_and_edges_local_and_tracking(model, state):
     assert rows[valid].tolist() == [2, 5, 6] and int(dropped) == 0  # stereo of 2, (1,2), (2,1)
 
 
+def test_tracking_capacity_bounds_every_tracking_problem():
+    """Tracking has its own edge capacity (``Dims.E_track``): the new keyframe's stereo rows and
+    its temporal and cross rows to the ``radius`` previous keyframes, both directions. By hand for
+    2 depth cameras, one stereo and one cross pair, radius 2: 1 + 2·2·(2 + 1) = 13. Every
+    tracking problem of the template fits it (none dropped), and a full window reaches it."""
+    from bamf_jax.sim.rigs import load_rig
+
+    cal = load_rig("tumvi")
+    cfg = SlamConfig(image_size=(32, 32), window=3, fixed_priors=2, radius=2, depth_cameras=(0, 1),
+                     stereo_pairs=((0, 1),), cross_pairs=((0, 1),), mode="vo", buffer=7, imu_init_keyframes=3,
+                     keyframe_thresh=4.0)
+    m = build_model(cfg, cal.rig.resized(32, 32), 2, ((0, 1),), ((0, 1),), None, OracleProvider())
+    assert m.dims.E_track == 13 and m.dims.E == 96
+    st0 = init_state(m, {}, _empty_frame(m))
+    most = 0
+    for n in range(1, m.dims.N + 1):
+        for retired in (False, True):
+            st = _with_keyframes(st0, list(range(n)), retired=retired)
+            free, disp_free, *_ = stages.window_masks(m, st, True)
+            rows, valid, dropped = stages.select_edges(m, st, free, disp_free, True, m.dims.E_track)
+            assert int(dropped) == 0, (n, retired)
+            most = max(most, int(valid.sum()))
+            ii, jj = np.asarray(m.tmpl_ii)[np.asarray(rows)[valid]], np.asarray(m.tmpl_jj)[np.asarray(rows)[valid]]
+            assert np.all((ii == n - 1) | (jj == n - 1))  # only the new keyframe's edges
+    assert most == 13
+
+
 def test_window_masks_after_retirement_and_inertial(model, state):
     st = _with_keyframes(state, [10, 11, 12], retired=True).replace(inertial=jnp.asarray(True))
     free, disp_free, motion_fixed, scale_fixed = stages.window_masks(model, st, False)
