@@ -191,3 +191,28 @@ def test_monocular_vio_estimates_the_scale(syn):
     se3 = ate(res.keyframes, syn.frame_ground_truth, align_method="se3")
     assert sim3.stats.rmse < 0.05 and se3.stats.rmse < 0.08, (sim3.stats.rmse, se3.stats.rmse)
     assert abs(sim3.alignment.scale - 1.0) < 0.1  # metric after the initialisation
+
+
+def test_tracking_program_equals_the_one_padded_to_local_ba(syn):
+    """Tracking's own edge capacity (``Dims.E_track``) solves the same problem as padding it to
+    the local-BA capacity (the one program both shared before): on a state from a real run, with
+    the newest keyframe pushed 1 cm off, poses and depths agree to float32 rounding."""
+    import dataclasses
+
+    from bamf_jax.slam import stages
+
+    seq = syn.to_sequence()
+    cfg = tiny_cfg("vio")
+    res = bamf_jax.slam.run(seq, cfg, flow="oracle", progress=False)
+    model, params, _ = driver.build(seq, cfg, flow="oracle")
+    assert model.dims.E_track < model.dims.E
+    st = res.state
+    st = st.replace(T_w_b=st.T_w_b.at[st.n - 1, 4].add(0.01))
+    padded = model.replace(dims=dataclasses.replace(model.dims, E_track=model.dims.E))
+    a, sa = jax.jit(lambda s: stages.optimize(model, params, s, True))(st)
+    b, sb = jax.jit(lambda s: stages.optimize(padded, params, s, True))(st)
+    assert int(sa) == int(sb) == 0
+    moved = float(np.abs(np.asarray(a.T_w_b) - np.asarray(st.T_w_b)).max())
+    assert moved > 1e-3  # tracking did work
+    np.testing.assert_allclose(np.asarray(a.T_w_b), np.asarray(b.T_w_b), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(a.disps), np.asarray(b.disps), atol=1e-4)
