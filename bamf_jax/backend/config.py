@@ -33,8 +33,10 @@ class BackendConfig:
     bench_pgo_replay.py``): the error of a loop's relative pose correlates with a low fraction
     (−0.51); at 0.3 the 146 accepted loops had a median error of 1.4 cm, worse than the odometry
     chain between their keyframes (1.1 cm), and took the final keyframe ATE from 2.72 (without
-    loops) to 2.92 cm; keeping the 39 loops at ≥ 0.5 gives 2.73 cm. On the TUM-VI rig every
-    accepted loop was above 0.5 (median 0.77)."""
+    loops) to 2.92 cm; keeping the 39 loops at ≥ 0.5 gives 2.73 cm in a replay. In the full run at
+    0.5 the 43 accepted loops' median error is 0.55 cm (the chain's 0.76 cm), but the frame ATE
+    stayed 3.04 cm (3.03 at 0.3): on that trajectory the VIO drift is as small as a loop's error.
+    On the TUM-VI rig every accepted loop was above 0.5 (median 0.77): room1 120 s is unchanged."""
     max_residual_px: float = 0.5
     """Verification 2 (grid px, not scaled: the flow's accuracy is a fraction of a full-resolution
     pixel at any width): median reprojection residual of the confident pixels after the loop's
