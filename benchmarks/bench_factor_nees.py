@@ -14,7 +14,9 @@ estimates), and the predicted standard deviations.
 
 ``--imu`` runs the backend too (no retrieval) and reports the χ² of every IMU preintegration
 factor the keyframe store holds for its final BA, at the store's estimate (the frontend's)
-and at the ground truth (poses, velocities, biases): 15 per factor is calibrated.
+and at the ground truth (poses, velocities, biases): 15 per factor is calibrated. Since 8e307eb the
+final BA's store holds the retired keyframes only (the window follows rigidly), so a rerun
+counts fewer IMU factors than the RESULTS row of 2026-12-16 (19 on the demo, window included).
 """
 
 from __future__ import annotations

@@ -80,15 +80,13 @@ def kf_ate(blob: dict, T: np.ndarray) -> tuple[float, float]:
 
 def relative_errors(blob: dict) -> dict:
     """Errors of the loops' and the odometry factors' relative poses against the truth."""
-    import jax.numpy as jnp
-    import jaxlie
+    from bamf_jax.backend import loops as L
 
     gt = blob["gt"]["T"]
-    se3 = lambda x: jaxlie.SE3(jnp.asarray(x, jnp.float64 if x.dtype == np.float64 else jnp.float32))  # noqa: E731
 
     def err(ki, kj, T_ij, cov):
-        T_gt = se3(gt[ki]).inverse() @ se3(gt[kj])
-        e = np.asarray((T_gt.inverse() @ se3(np.asarray(T_ij, np.float64))).log(), np.float64)
+        T_gt = L._compose(L._inverse(gt[ki]), gt[kj])
+        e = L.log_se3(L._compose(L._inverse(T_gt), np.asarray(T_ij, np.float64)))
         return float(np.linalg.norm(e[:3])), float(np.degrees(np.linalg.norm(e[3:]))), float(e @ np.linalg.solve(cov, e))
 
     out = {}

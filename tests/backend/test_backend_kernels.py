@@ -323,7 +323,12 @@ def test_finish_moves_the_window_rigidly_with_the_newest_stored_keyframe(inertia
     P = bk.poses()
     for k in range(12):  # stored: back on the truth; the window: moved with keyframe 7, so there too
         np.testing.assert_allclose(P[k][4:], truth[k][4:], atol=2e-3, err_msg=f"keyframe {k}")
-    for k in range(8, 12):  # its shape as the frontend left it (to float32 rounding of the correction)
-        np.testing.assert_allclose(L._compose(L._inverse(P[8]), P[k]), L._compose(L._inverse(start[8]), start[k]),
-                                   atol=1e-6)
+    def rel64(A, B):  # B in A's frame, float64 (the loops helpers go through jaxlie in float32)
+        Ra, Rb = G.quat_to_matrix(A[:4]), G.quat_to_matrix(B[:4])
+        return Ra.T @ Rb, Ra.T @ (B[4:] - A[4:])
+
+    for k in range(8, 12):  # its shape exactly as the frontend left it
+        (R1, t1), (R0, t0) = rel64(P[8], P[k]), rel64(start[8], start[k])
+        np.testing.assert_allclose(R1, R0, atol=1e-12)
+        np.testing.assert_allclose(t1, t0, atol=1e-12)
     np.testing.assert_allclose(bk.store.v[8:], v[8:], atol=2e-3)
