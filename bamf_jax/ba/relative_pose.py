@@ -148,25 +148,39 @@ def relative_pose_factors_to(
     T = state.T_w_b.wxyz_xyz
     eye = jnp.eye(6, dtype=T.dtype)
 
-    def one(j):
-        sel = touch & ((t.ii == j) | (t.jj == j))
-        w = t.w * sel[:, None, None].astype(t.w.dtype)
-        # Right perturbation ξ of T_ij with T_w_bi held: T_w_bj ← T_w_bj exp(ξ) (edges i→j), and
-        # for edges j→i the source pose moves: T_w_bj is then their ii pose, the same ξ.
-        J = jnp.where((t.jj == j)[:, None, None, None], t.Jj, t.Ji)  # (E, P, 2, 6)
-        H = jnp.einsum("epca,epc,epcb->ab", J, w, J)
-        g = jnp.einsum("epca,epc,epc->a", J, w, t.r)
-        m = jnp.sum(w > 0)
-        enough = m > 6
+    # Each touching edge has one partner: its end that is not i. Right perturbation ξ of T_ij
+    # with T_w_bi held: T_w_bj ← T_w_bj exp(ξ), so an edge i→j takes its target Jacobian and
+    # an edge j→i its source one. Reduce every edge to its 6×6 normal equations once, then sum
+    # the edges of each partner (a K×E selection): the cost is one pass over the edges, not K.
+    js = jnp.asarray(js, jnp.int32)
+    w = t.w * touch[:, None, None].astype(t.w.dtype)
+    other = jnp.where(t.ii == i, t.jj, t.ii)
+    J = jnp.where((t.ii == i)[:, None, None, None], t.Jj, t.Ji)  # (E, P, 2, 6)
+    He = jnp.einsum("epca,epc,epcb->eab", J, w, J)
+    ge = jnp.einsum("epca,epc,epc->ea", J, w, t.r)
+    me = jnp.sum(w > 0, axis=(1, 2))
+    S = touch[None, :] & (other[None, :] == js[:, None])  # (K, E)
+    Sf = S.astype(He.dtype)
+    H = jnp.einsum("ke,eab->kab", Sf, He)
+    g = Sf @ ge
+    m = jnp.sum(jnp.where(S, me[None, :], 0), axis=1)
+    enough = m > 6
+
+    def solve_one(H, g, enough):
         Hs = jnp.where(enough, H + damping * eye, eye)
         cf = jax.scipy.linalg.cho_factor(Hs, lower=True)
-        dx = jax.scipy.linalg.cho_solve(cf, jnp.where(enough, g, 0.0))
-        res = jnp.einsum("epca,a->epc", J, dx) - t.r  # J Δx − r (zero where w = 0)
-        sigma2 = jnp.sum(w * res * res) / jnp.maximum(m - 6, 1).astype(H.dtype)
-        cov = sigma2 * jax.scipy.linalg.cho_solve(cf, eye)
-        cov = jnp.where(enough, 0.5 * (cov + cov.T), 1e6 * eye)
-        T_ij = jaxlie.SE3(T[i]).inverse() @ jaxlie.SE3(T[j]) @ jaxlie.SE3.exp(jnp.where(enough & step, dx, 0.0))
-        return T_ij.wxyz_xyz, cov, m
+        return jax.scipy.linalg.cho_solve(cf, jnp.where(enough, g, 0.0)), jax.scipy.linalg.cho_solve(cf, eye)
 
-    T_ij, cov, m = jax.vmap(one)(jnp.asarray(js, jnp.int32))
+    dx, Hinv = jax.vmap(solve_one)(H, g, enough)
+    # J Δx − r per edge with its partner's Δx (exact, no expansion that cancels in float32);
+    # equal partners in ``js`` (padding) share a Δx, so the first match stands for all.
+    k_e = jnp.argmax(S, axis=0)
+    res = jnp.einsum("epca,ea->epc", J, dx[k_e]) - t.r
+    ce = jnp.sum(w * res * res, axis=(1, 2))
+    sigma2 = (Sf @ ce) / jnp.maximum(m - 6, 1).astype(H.dtype)
+    cov = sigma2[:, None, None] * Hinv
+    cov = jnp.where(enough[:, None, None], 0.5 * (cov + jnp.swapaxes(cov, 1, 2)), 1e6 * eye)
+    xi = jnp.where((enough & step)[:, None], dx, 0.0)
+    T_i_inv = jaxlie.SE3(T[i]).inverse()
+    T_ij = jax.vmap(lambda Tj, x: (T_i_inv @ jaxlie.SE3(Tj) @ jaxlie.SE3.exp(x)).wxyz_xyz)(T[js], xi)
     return jaxlie.SE3(T_ij), cov, m

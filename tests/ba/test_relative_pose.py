@@ -79,6 +79,33 @@ def test_relative_pose_factor_at_the_estimate():
     assert err(jaxlie.SE3(T_s.wxyz_xyz[0])) < 0.2 * err(est)
 
 
+def test_factors_to_several_partners_use_each_partners_edges_only():
+    """The batched factors of keyframe 0 to partners (1, 2, 3, 3) equal the single-partner
+    factor (the Monte-Carlo-checked one) on that partner's edges alone: edges of both
+    directions and camera pairs, a cross-camera edge within 0 and an edge 1→2 (not touching
+    0) in the problem; a repeated partner (window padding) gets the same factor."""
+    from bamf_jax.ba import relative_pose_factors_to
+
+    rig = scene.make_rig(2)
+    T = scene.poses(4, seed=3)
+    d = scene.true_disps(rig, T, 2)
+    pairs = ([(0, j, a, b) for j in (1, 2, 3) for a in range(2) for b in range(2)]
+             + [(j, 0, a, a) for j in (1, 2) for a in range(2)] + [(1, 2, 0, 0), (0, 0, 0, 1)])
+    f = scene.edges_for(rig, T, d, pairs)
+    rng = np.random.default_rng(1)
+    f = f.replace(target=f.target + jnp.asarray(rng.normal(0, 0.3, f.target.shape), jnp.float32),
+                  weight=f.weight * jnp.asarray(rng.uniform(0.2, 2.0, f.weight.shape), jnp.float32))
+    st = BAState.create(scene.rplus(T, jnp.asarray(rng.normal(0, 0.01, (4, 6)), jnp.float32)), d)
+    T_b, cov_b, m_b = relative_pose_factors_to(rig, st, f, 0, jnp.asarray([1, 2, 3, 3]))
+    for k, j in enumerate((1, 2, 3, 3)):
+        own = ((f.ii == 0) & (f.jj == j)) | ((f.ii == j) & (f.jj == 0))
+        T_1, cov_1, m_1 = relative_pose_factor(rig, st, f.replace(valid=f.valid & own), 0, j)
+        assert int(m_b[k]) == int(m_1) > 100
+        np.testing.assert_allclose(np.asarray(T_b.wxyz_xyz[k]), np.asarray(T_1.wxyz_xyz), atol=2e-6)
+        np.testing.assert_allclose(np.asarray(cov_b[k]), np.asarray(cov_1), rtol=1e-4,
+                                   atol=1e-4 * float(np.abs(np.asarray(cov_1)).max()))
+
+
 def _to_gtsam(T: jaxlie.SE3) -> gtsam.Pose3:
     w, x, y, z = np.asarray(T.rotation().wxyz, np.float64)
     return gtsam.Pose3(gtsam.Rot3.Quaternion(w, x, y, z), np.asarray(T.translation(), np.float64))
