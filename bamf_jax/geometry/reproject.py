@@ -27,8 +27,17 @@ from bamf_jax.geometry.camera import Camera
 
 
 def _apply(R: jnp.ndarray, t: jnp.ndarray, f: jnp.ndarray, d: jnp.ndarray) -> jnp.ndarray:
-    """Homogeneous transform of ``[f, d]`` (..., 3), (...) -> (..., 3) direction ``R f + t d``."""
-    return jnp.einsum("ij,...j->...i", R, f) + jnp.einsum("...,i->...i", d, t)
+    """Homogeneous transform of ``[f, d]`` (..., 3), (...) -> (..., 3) direction ``R f + t d``
+    (unrolled over the contraction, as ``_rows_times``)."""
+    lead = (1,) * (f.ndim - 1)
+    return sum(R[:, k].reshape(lead + (3,)) * f[..., k : k + 1] for k in range(3)) + d[..., None] * t.reshape(lead + (3,))
+
+
+def _rows_times(A: jnp.ndarray, M: jnp.ndarray) -> jnp.ndarray:
+    """``A @ M`` for (..., 2, 3) rows and a (3, 3) or (..., 3, 3) matrix, unrolled over the
+    contraction (elementwise: XLA fuses it)."""
+    M = M.reshape((1,) * (A.ndim - M.ndim) + M.shape)
+    return sum(A[..., :, k : k + 1] * M[..., None, k, :] for k in range(3))
 
 
 def _valid_disp(d):
@@ -104,13 +113,15 @@ def reproject_jacobians(
     P_cj = _apply(R_cj_b, t_cj_b, P_bj, d)  # point in camera j
     uv_j, J_proj, ok_j = cam_j.project_jacobian(P_cj)
 
-    dI = jnp.einsum("...,ij->...ij", d, jnp.eye(3, dtype=f.dtype))
+    # J_pose = J_proj · R · [±d I, ∓[P]×]: the 2×3 row block A = J_proj · R first, then
+    # [±d A, ∓A [P]×]. Written as broadcast sums, not tiny batched dots (XLA:CPU runs a
+    # (2×3)·(3×3) dot per pixel an order of magnitude slower than the fused elementwise form).
     R_cj_bi = R_cj_b @ R_bj_bi
-    dP_dxi_i = jnp.einsum("ij,...jk->...ik", R_cj_bi, jnp.concatenate([dI, -skew(P_bi)], -1))
-    dP_dxi_j = jnp.einsum("ij,...jk->...ik", R_cj_b, jnp.concatenate([-dI, skew(P_bj)], -1))
+    A_i = _rows_times(J_proj, R_cj_bi)
+    A_j = _rows_times(J_proj, R_cj_b)
+    dd = d[..., None, None]
+    J_pose_i = jnp.concatenate([dd * A_i, -_rows_times(A_i, skew(P_bi))], -1)
+    J_pose_j = jnp.concatenate([-dd * A_j, _rows_times(A_j, skew(P_bj))], -1)
     t_cj_ci = R_cj_bi @ t_bi_ci + R_cj_b @ t_bj_bi + t_cj_b  # ∂P_cj/∂d
-
-    J_pose_i = J_proj @ dP_dxi_i
-    J_pose_j = J_proj @ dP_dxi_j
-    J_disp = jnp.einsum("...ij,j->...i", J_proj, t_cj_ci)
+    J_disp = sum(J_proj[..., k] * t_cj_ci[k] for k in range(3))  # a scalar per k: no rank promotion
     return uv_j, ok_i & ok_j & _valid_disp(d), J_pose_i, J_pose_j, J_disp
