@@ -137,13 +137,17 @@ class ClassicalFlow:
 
 class ClassicalProvider:
     """The DIS provider inside the jitted step (``bamf_jax.flow.graph``): a host ``ClassicalFlow``
-    behind ``jax.pure_callback``. The per-edge cache of the host class becomes per-template-row
-    state (``edges``: target and weight), so DIS runs once per edge, the first time the edge
-    is used, and never again while it stays in the window.
+    behind two named custom calls (``bamf_jax.flow.host_call``: unlike ``jax.pure_callback``,
+    the step that holds them is kept in the persistent compilation cache). The per-edge cache
+    of the host class becomes per-template-row state (``edges``: target and weight), so DIS
+    runs once per edge, the first time the edge is used, and never again while it stays in
+    the window.
 
-    Hashable by value (the flow's settings and lens masks): a second run of the same rig and
-    settings in a process reuses the compiled step, whose callback then calls the first run's
-    ``ClassicalFlow`` (stateless for this use: the settings are the same)."""
+    Hashable by value (the flow's settings and lens masks), and the calls carry a digest of
+    the same settings: a second run of the same rig and settings, in this process or from
+    the cache in another, reuses the compiled step, whose calls then reach the latest
+    ``ClassicalFlow`` bound to those settings (stateless for this use: the settings are the
+    same)."""
 
     name = "classical"
 
@@ -154,6 +158,12 @@ class ClassicalProvider:
         f = flow
         self._key = (f.stride, f.preset, f.fb_sigma, f.photo_sigma, f.min_intensity, f.warm_start, f.min_consistent,
                      f.valid_masks.shape, hashlib.sha1(np.ascontiguousarray(f.valid_masks)).hexdigest())
+        from bamf_jax.flow import host_call
+
+        self._call_key = host_call.key_of("ClassicalProvider", *self._key)
+        host_call.bind("bamf_dis_mean_flow", self._call_key,
+                       lambda I0, I1: np.float32(self.flow.mean_flow_images(I0, I1)))
+        host_call.bind("bamf_dis_edges", self._call_key, self._edges_host)
 
     def __hash__(self):
         return hash(self._key)
@@ -174,11 +184,22 @@ class ClassicalProvider:
         import jax
         import jax.numpy as jnp
 
-        def host(I0, I1):
-            return np.float32(self.flow.mean_flow_images(np.asarray(I0), np.asarray(I1)))
+        from bamf_jax.flow import host_call
 
-        return jax.pure_callback(host, jax.ShapeDtypeStruct((), jnp.float32), kf.images[0], frame.images[0],
-                                 vmap_method="sequential")
+        return host_call.call("bamf_dis_mean_flow", self._call_key, jax.ShapeDtypeStruct((), jnp.float32),
+                              kf.images[0], frame.images[0])
+
+    def _edges_host(self, images, ii, jj, ca, cb, coords, need):
+        """DIS of the edges marked ``need`` (the others stay zero): targets and weights (E, h, w, 2)."""
+        E, h, w = coords.shape[:3]
+        tgt = np.zeros((E, h, w, 2), np.float32)
+        wgt = np.zeros((E, h, w, 2), np.float32)
+        for e in np.flatnonzero(need):
+            a, b = int(ca[e]), int(cb[e])
+            tgt[e], wgt[e] = self.flow._edge(images[ii[e], a], images[jj[e], b], a, b,
+                                             coords[e] if self.flow.warm_start else None)
+            self.flow.pairs_computed += 1
+        return tgt, wgt
 
     def correspond(self, model, params, win, edges, q):
         import jax
@@ -189,23 +210,13 @@ class ClassicalProvider:
         E = q.rows.shape[0]
         h, w = q.coords.shape[1:3]
         need = q.valid & q.new
-        warm = self.flow.warm_start
-
-        def host(images, ii, jj, ca, cb, coords, need):
-            images, coords, need = np.asarray(images), np.asarray(coords), np.asarray(need)
-            tgt = np.zeros((E, h, w, 2), np.float32)
-            wgt = np.zeros((E, h, w, 2), np.float32)
-            for e in np.flatnonzero(need):
-                a, b = int(ca[e]), int(cb[e])
-                tgt[e], wgt[e] = self.flow._edge(images[ii[e], a], images[jj[e], b], a, b, coords[e] if warm else None)
-                self.flow.pairs_computed += 1
-            return tgt, wgt
-
         shapes = (jax.ShapeDtypeStruct((E, h, w, 2), jnp.float32),) * 2
 
         def run():
-            return jax.pure_callback(host, shapes, win.images, q.ii, q.jj, q.ca, q.cb, q.coords, need,
-                                     vmap_method="sequential")
+            from bamf_jax.flow import host_call
+
+            return host_call.call("bamf_dis_edges", self._call_key, shapes, win.images, q.ii, q.jj, q.ca, q.cb,
+                                  q.coords, need)
 
         zeros = jnp.zeros((E, h, w, 2), jnp.float32)
         t_new, w_new = jax.lax.cond(jnp.any(need), run, lambda: (zeros, zeros))

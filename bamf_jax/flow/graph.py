@@ -18,8 +18,9 @@ A provider is a static (hashable) object of the ``SlamModel``; its data lives in
   source depth map's damping (RFT) or None. ``edges`` is the per-row store, updated.
 
 Everything is pure and traced except the classical provider, whose DIS flow runs on the host
-behind ``jax.pure_callback`` (the one host stage of the step; under ``vmap`` it runs once per
-sequence, sequentially).
+behind named custom calls (``bamf_jax.flow.host_call``; the one host stage of the step, cached
+across processes unlike ``jax.pure_callback``; under ``vmap`` it runs once per sequence,
+sequentially).
 """
 
 from __future__ import annotations

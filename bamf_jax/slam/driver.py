@@ -32,6 +32,7 @@ import jaxlie
 import numpy as np
 
 from bamf_jax.config import SlamConfig
+from bamf_jax.flow import host_call
 from bamf_jax.io import Sequence, Trajectory
 from bamf_jax.slam import gauge
 from bamf_jax.geometry import Rig
@@ -647,6 +648,7 @@ def run(seq: Sequence, cfg: SlamConfig, flow: str = "classical", weights: str | 
         frames = jax.device_put(frames)
         state, outs = _scan(model, params, state, frames)
         outs = jax.device_get(outs)
+        host_call.raise_pending()  # a host stage (DIS) that failed inside the step
         dt = time.perf_counter() - t
         device_s += dt
         if first_chunk_s is None:
@@ -816,6 +818,7 @@ def run_batch(seqs: list[Sequence], cfg: SlamConfig, flow: str = "oracle", weigh
         frames = jax.device_put(frames, sharding) if sharding is not None else jax.device_put(frames)
         state, outs = scan_b(model, params, state, frames)
         outs = jax.device_get(outs)
+        host_call.raise_pending()
         dt = time.perf_counter() - t
         device_s += dt
         first_chunk_s = dt if first_chunk_s is None else first_chunk_s

@@ -1,0 +1,167 @@
+"""Host stages as named custom calls (``bamf_jax.flow.host_call``): results under jit, vmap and
+scan; errors re-raised on the host; the program kept in the persistent compilation cache (a
+fresh process loads it: JAX's own cache-hit event), which ``jax.pure_callback`` never is; the
+in-graph DIS provider equals the host ``ClassicalFlow``."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bamf_jax.flow import ClassicalFlow, host_call
+from bamf_jax.flow.classical import ClassicalProvider
+from bamf_jax.flow.graph import EdgeQuery, KeyframeView
+from bamf_jax.slam.driver import lens_masks
+
+KEY = host_call.key_of("test_host_call", 1)
+
+
+def _affine(x, s):
+    return (np.asarray(x, np.float64) * 2.0 + s[0]).astype(np.float32), np.int32(x.size)
+
+
+host_call.bind("bamf_test_affine", KEY, _affine)
+
+
+def _call(x, s):
+    return host_call.call("bamf_test_affine", KEY, (jax.ShapeDtypeStruct(x.shape, jnp.float32),
+                                                    jax.ShapeDtypeStruct((), jnp.int32)), x, s)
+
+
+def test_results_under_jit_vmap_and_scan():
+    x = jnp.arange(6.0, dtype=jnp.float32).reshape(2, 3)
+    s = jnp.asarray([0.5], jnp.float32)
+    y, n = jax.jit(_call)(x, s)
+    np.testing.assert_array_equal(np.asarray(y), np.asarray(x) * 2 + 0.5)
+    assert int(n) == 6
+    xb = jnp.stack([x, x + 1, x + 2])
+    yb, nb = jax.jit(jax.vmap(_call, in_axes=(0, None)))(xb, s)
+    np.testing.assert_array_equal(np.asarray(yb), np.asarray(xb) * 2 + 0.5)
+    assert np.asarray(nb).tolist() == [6, 6, 6]
+
+    def body(c, xi):
+        y, _ = _call(xi + c, s)
+        return c + 1.0, jnp.sum(y)
+
+    _, sums = jax.jit(lambda xs: jax.lax.scan(body, jnp.zeros((), jnp.float32), xs))(xb)
+    np.testing.assert_allclose(np.asarray(sums), [np.sum((np.asarray(xb[k]) + k) * 2 + 0.5) for k in range(3)])
+
+
+def test_an_error_in_the_host_function_is_raised_on_the_host():
+    key = host_call.key_of("test_host_call", "fails")
+
+    def fails(x):
+        raise ValueError("bad image in camera 3")
+
+    host_call.bind("bamf_test_fails", key, fails)
+    y = jax.jit(lambda x: host_call.call("bamf_test_fails", key, jax.ShapeDtypeStruct(x.shape, jnp.float32), x))(
+        jnp.ones((3,), jnp.float32))
+    assert np.isnan(np.asarray(y)).all(), "float results of a failed call are NaN"
+    with pytest.raises(RuntimeError, match="bad image in camera 3"):
+        host_call.raise_pending()
+    host_call.raise_pending()  # raised once, then cleared
+
+
+def test_a_key_without_a_function_is_an_error():
+    other = host_call.key_of("test_host_call", "unbound")
+    jax.jit(lambda x: host_call.call("bamf_test_affine", other, (jax.ShapeDtypeStruct(x.shape, jnp.float32),
+                                                                 jax.ShapeDtypeStruct((), jnp.int32)), x,
+                                     jnp.zeros((1,), jnp.float32)))(jnp.ones((2,), jnp.float32))
+    with pytest.raises(RuntimeError, match="no function bound"):
+        host_call.raise_pending()
+
+
+_CHILD = textwrap.dedent("""
+    import sys
+    import jax, jax.numpy as jnp, numpy as np
+    from jax._src import monitoring
+    jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    events = []
+    monitoring.register_event_listener(lambda name, **kw: events.append(name))
+    from bamf_jax.flow import host_call
+    key = host_call.key_of("test_host_call", "cache")
+    host_call.bind("bamf_test_cache", key, lambda x: x + 1)
+    kind = sys.argv[2]
+
+    def host(x):
+        if kind == "ffi":
+            return host_call.call("bamf_test_cache", key, jax.ShapeDtypeStruct(x.shape, x.dtype), x)
+        return jax.pure_callback(lambda a: np.asarray(a) + 1, jax.ShapeDtypeStruct(x.shape, x.dtype), x)
+
+    def stepper(x):
+        return jax.lax.scan(lambda c, _: (host(c) * 0.5, None), x, jnp.arange(3))[0]
+
+    y = np.asarray(jax.jit(stepper)(jnp.full((4,), 8.0, jnp.float32)))
+    host_call.raise_pending()
+    hits = sum(e == "/jax/compilation_cache/cache_hits" for e in events)
+    print(float(y[0]), hits)
+""")
+
+
+def _child(cache, kind):
+    out = subprocess.run([sys.executable, "-c", _CHILD, str(cache), kind], capture_output=True, text=True, check=True)
+    y, hits = out.stdout.split()
+    return float(y), int(hits)
+
+
+def test_the_program_is_loaded_from_the_persistent_cache_in_a_new_process(tmp_path):
+    """The reason for custom calls: the program is written to the cache and a second process
+    loads it (and its call reaches that process's function); with ``jax.pure_callback`` it is
+    never written."""
+    expect = ((((8.0 + 1) * 0.5) + 1) * 0.5 + 1) * 0.5
+
+    def entries(d):
+        return [p.name for p in d.iterdir() if p.name.startswith("jit_stepper-")] if d.is_dir() else []
+
+    y1, hits1 = _child(tmp_path / "ffi", "ffi")
+    assert len(entries(tmp_path / "ffi")) == 1
+    y2, hits2 = _child(tmp_path / "ffi", "ffi")
+    assert y1 == y2 == pytest.approx(expect)
+    y3, _ = _child(tmp_path / "cb", "callback")
+    _, cb_hits2 = _child(tmp_path / "cb", "callback")
+    assert y3 == pytest.approx(expect)
+    assert entries(tmp_path / "cb") == [], "JAX started caching host callbacks: host_call may no longer be needed"
+    # the helper programs (jnp.full, ...) hit in both; the step program only with custom calls
+    assert hits2 == cb_hits2 + 1 and hits1 == 0
+
+
+def test_the_in_graph_dis_provider_equals_the_host_flow(flow_scene):
+    """ClassicalProvider.correspond / mean_flow inside jit against ClassicalFlow called directly:
+    the edges marked new are computed, the others keep their stored rows."""
+    masks = lens_masks(flow_scene.rig)
+    prov = ClassicalProvider(ClassicalFlow(masks))
+    ref = ClassicalFlow(masks)
+    imgs = np.stack([flow_scene.syn.images[k] for k in (0, 2, 4)])  # window of 3 keyframes (N, cams, H, W)
+    h, w = flow_scene.grid.shape[:2]
+    edges_ij = [(0, 1, 0, 0), (1, 2, 1, 1), (2, 0, 0, 1), (1, 1, 0, 1)]
+    E = len(edges_ij) + 1  # one padding row
+    ii, jj, ca, cb = (jnp.asarray([e[k] for e in edges_ij] + [0], jnp.int32) for k in range(4))
+    valid = jnp.asarray([True] * len(edges_ij) + [False])
+    new = jnp.asarray([True, True, False, True, True])
+    stored = jnp.full((6, h, w, 2), 7.0, jnp.float32)
+    q = EdgeQuery(rows=jnp.arange(E, dtype=jnp.int32), ii=ii, jj=jj, ca=ca, cb=cb, valid=valid,
+                  coords=jnp.zeros((E, h, w, 2), jnp.float32), cvalid=jnp.ones((E, h, w), bool), new=new)
+    win = KeyframeView(key=jnp.arange(3), images=jnp.asarray(imgs), feats={}, T_w_b=jnp.zeros((3, 7)))
+    tgt, wgt, _, store = jax.jit(lambda win, q: prov.correspond(None, None, win, {"target": stored, "weight": stored}, q))(win, q)
+    for e, (i, j, a, b) in enumerate(edges_ij):
+        if bool(new[e]):
+            t_ref, w_ref = ref._edge(imgs[i, a], imgs[j, b], a, b, None)
+            np.testing.assert_array_equal(np.asarray(tgt[e]), t_ref)
+            np.testing.assert_array_equal(np.asarray(wgt[e]), w_ref)
+        else:
+            assert np.all(np.asarray(tgt[e]) == 7.0), "a row seen before keeps its stored flow"
+    np.testing.assert_array_equal(np.asarray(store["target"][:4]), np.asarray(tgt[:4]))
+    assert np.all(np.asarray(store["target"][4:]) == 7.0), "the padding row writes nothing"
+    kf = KeyframeView(key=jnp.asarray(0), images=jnp.asarray(imgs[0]), feats={}, T_w_b=jnp.zeros((7,)))
+    fr = KeyframeView(key=jnp.asarray(1), images=jnp.asarray(imgs[2]), feats={}, T_w_b=jnp.zeros((7,)))
+    mf = jax.jit(lambda kf, fr: prov.mean_flow(None, None, kf, None, fr))(kf, fr)
+    host_call.raise_pending()
+    assert float(mf) == pytest.approx(ref.mean_flow_images(imgs[0, 0], imgs[2, 0]), rel=1e-6)
