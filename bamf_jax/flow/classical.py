@@ -21,6 +21,10 @@ computed once and cached until one of its keyframes leaves the window.
 
 from __future__ import annotations
 
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
 import cv2
 import numpy as np
 
@@ -59,13 +63,32 @@ class ClassicalFlow:
         self.warm_start = warm_start
         self.min_consistent = min_consistent
         self.preset = preset
-        self._dis = cv2.DISOpticalFlow_create(_PRESETS[preset])
         self._dis_fast = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_FAST)
+        self._local = threading.local()  # one DIS instance per thread (edges run in a pool)
+        self._pool = None
         self._grid = grid_points(self.width, self.height, stride)
         self._full = np.stack(np.meshgrid(np.arange(self.width, dtype=np.float32), np.arange(self.height, dtype=np.float32), indexing="xy"), -1)
         self._grid_valid = np.stack([sample(m.astype(np.float32), self._grid, nearest=True) > 0.5 for m in self.valid_masks])
         self._cache: dict[tuple[int, int, int, int], tuple[np.ndarray, np.ndarray]] = {}
         self.pairs_computed = 0
+
+    def _dis(self):
+        d = getattr(self._local, "dis", None)
+        if d is None:
+            d = self._local.dis = cv2.DISOpticalFlow_create(_PRESETS[self.preset])
+        return d
+
+    def edges(self, jobs: list[tuple]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """``_edge`` of each ``(I0, I1, ca, cb, coords)``, in a pool of one thread per core (at
+        most one per job). OpenCV releases the GIL in DIS, and its own parallel loop leaves
+        cores idle on these small images: 4 cameras at 256×192 on 2 cores, 5.6 → 4.3 ms per
+        edge. The result does not depend on the thread (each edge is computed alone)."""
+        workers = min(len(jobs), os.cpu_count() or 1)
+        if workers <= 1:
+            return [self._edge(*j) for j in jobs]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="bamf-dis")
+        return list(self._pool.map(lambda j: self._edge(*j), jobs))
 
     def mean_flow(self, src, dst) -> float:
         """Motion filter: mean DIS flow magnitude of camera 0 (feature-grid pixels) over the lens area.
@@ -118,8 +141,9 @@ class ClassicalFlow:
             init = cv2.resize(flow_grid, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
             maps = self._full + init
             I1 = cv2.remap(I1, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        fw = self._dis.calc(I0, I1, None)
-        bw = self._dis.calc(I1, I0, None)
+        dis = self._dis()
+        fw = dis.calc(I0, I1, None)
+        bw = dis.calc(I1, I0, None)
         f = sample(fw, p)  # (h, w, 2) residual flow at the grid centres
         q = p + f  # matched point in the (warped) target image
         fb = np.linalg.norm(f + sample(bw, q, border_value=1e3), axis=-1)
@@ -194,11 +218,12 @@ class ClassicalProvider:
         E, h, w = coords.shape[:3]
         tgt = np.zeros((E, h, w, 2), np.float32)
         wgt = np.zeros((E, h, w, 2), np.float32)
-        for e in np.flatnonzero(need):
-            a, b = int(ca[e]), int(cb[e])
-            tgt[e], wgt[e] = self.flow._edge(images[ii[e], a], images[jj[e], b], a, b,
-                                             coords[e] if self.flow.warm_start else None)
-            self.flow.pairs_computed += 1
+        rows = np.flatnonzero(need)
+        jobs = [(images[ii[e], ca[e]], images[jj[e], cb[e]], int(ca[e]), int(cb[e]),
+                 coords[e] if self.flow.warm_start else None) for e in rows]
+        for e, (t, w_) in zip(rows, self.flow.edges(jobs)):
+            tgt[e], wgt[e] = t, w_
+        self.flow.pairs_computed += len(rows)
         return tgt, wgt
 
     def correspond(self, model, params, win, edges, q):
