@@ -81,8 +81,10 @@ class ClassicalFlow:
     def edges(self, jobs: list[tuple]) -> list[tuple[np.ndarray, np.ndarray]]:
         """``_edge`` of each ``(I0, I1, ca, cb, coords)``, in a pool of one thread per core (at
         most one per job). OpenCV releases the GIL in DIS, and its own parallel loop leaves
-        cores idle on these small images: 4 cameras at 256×192 on 2 cores, 5.6 → 4.3 ms per
-        edge. The result does not depend on the thread (each edge is computed alone)."""
+        cores idle on these small images: Hilti 256×192 on the 2-core development machine, the
+        two DIS calls of an edge 5.6 → 4.3 ms, a whole edge 5.9 → 5.3 ms (the sampling holds the
+        GIL); a 20 s Hilti run did not change measurably there, the gain is for many-core
+        hosts. The result does not depend on the thread (each edge is computed alone)."""
         workers = min(len(jobs), os.cpu_count() or 1)
         if workers <= 1:
             return [self._edge(*j) for j in jobs]
