@@ -114,8 +114,9 @@ def reproject_jacobians(
     uv_j, J_proj, ok_j = cam_j.project_jacobian(P_cj)
 
     # J_pose = J_proj · R · [±d I, ∓[P]×]: the 2×3 row block A = J_proj · R first, then
-    # [±d A, ∓A [P]×]. Written as broadcast sums, not tiny batched dots (XLA:CPU runs a
-    # (2×3)·(3×3) dot per pixel an order of magnitude slower than the fused elementwise form).
+    # [±d A, ∓A [P]×], each product unrolled over its 3-contraction into elementwise terms that
+    # XLA fuses. As einsums these were tiny per-pixel dots with layout copies: 17 ms a call on
+    # a Hilti window (96 edges × 768 px) on the 2-core CPU, most of local BA (RESULTS.md).
     R_cj_bi = R_cj_b @ R_bj_bi
     A_i = _rows_times(J_proj, R_cj_bi)
     A_j = _rows_times(J_proj, R_cj_b)
