@@ -85,11 +85,11 @@ class ClassicalFlow:
         two DIS calls of an edge 5.6 → 4.3 ms, a whole edge 5.9 → 5.3 ms (the sampling holds the
         GIL); a 20 s Hilti run did not change measurably there, the gain is for many-core
         hosts. The result does not depend on the thread (each edge is computed alone)."""
-        workers = min(len(jobs), os.cpu_count() or 1)
-        if workers <= 1:
+        cores = os.cpu_count() or 1
+        if len(jobs) <= 1 or cores <= 1:
             return [self._edge(*j) for j in jobs]
         if self._pool is None:
-            self._pool = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="bamf-dis")
+            self._pool = ThreadPoolExecutor(cores, thread_name_prefix="bamf-dis")
         return list(self._pool.map(lambda j: self._edge(*j), jobs))
 
     def mean_flow(self, src, dst) -> float:

@@ -30,6 +30,7 @@ import threading
 from typing import Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -164,7 +165,7 @@ def bind(name: str, key: np.ndarray, fn: Callable) -> None:
 
 def call(name: str, key: np.ndarray, result_shapes, *operands, vmap_method: str = "sequential"):
     """The custom call ``name`` on ``operands`` (traced), with the binding ``key``."""
-    return jax.ffi.ffi_call(name, result_shapes, vmap_method=vmap_method)(jax.numpy.asarray(key, jax.numpy.int32),
+    return jax.ffi.ffi_call(name, result_shapes, vmap_method=vmap_method)(jnp.asarray(key, jnp.int32),
                                                                           *operands)
 
 
