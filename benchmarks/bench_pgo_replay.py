@@ -64,8 +64,8 @@ def make_backend(blob: dict, cfg):
     return bk
 
 
-def kf_ate(blob: dict, T: np.ndarray) -> tuple[float, float]:
-    """(keyframe ATE rmse, last keyframe's error) in metres, SE3 alignment."""
+def kf_ate(blob: dict, T: np.ndarray, align: str = "se3") -> tuple[float, float]:
+    """(keyframe ATE rmse, last keyframe's error) in metres, SE3 (or ``align``) alignment."""
     from bamf_jax.eval import ate
     from bamf_jax.io import Trajectory
 
@@ -74,7 +74,7 @@ def kf_ate(blob: dict, T: np.ndarray) -> tuple[float, float]:
     gt = blob["gt"]
     est = Trajectory(blob["ts_ns"][keys[order]], np.asarray(T)[order])
     ref = Trajectory(blob["ts_ns"], gt["T"])
-    a = ate(est, ref, align_method="se3")
+    a = ate(est, ref, align_method=align)
     return float(a.stats.rmse), float(a.errors[-1])
 
 
@@ -166,16 +166,18 @@ def replay(blob: dict, kw: dict) -> dict:
     dt = time.perf_counter() - t
     T = blob["T"].copy()
     T[: len(bk.store)] = bk.store.T_w_b
+    full = make_backend(blob, cfg)
+    full.store.set_poses(T)
     if window != "ba":
         R, tr = bk._correction(before)
-        full = make_backend(blob, cfg)
-        full.store.set_poses(T)
         full.store.move_entries(len(bk.store), R, tr)
-        T = full.store.T_w_b.copy()
+    if bk.scale != 1.0:  # final_scale, as Backend.finish does
+        full.store.rescale(bk.scale, full.store.T_w_b[0, 4:].copy())
+    T = full.store.T_w_b.copy()
     a, fin = kf_ate(blob, T)
     c = bk.calls[-1]
     return {"variant": {**kw, "loops": loops, "max_loop_d2": max_d2, "window": window}, "kf_ate_cm": 100 * a,
-            "last_kf_err_cm": 100 * fin, "loops_used": len(bk.loops), "status": c["status"],
+            "last_kf_err_cm": 100 * fin, "kf_ate_sim3_cm": 100 * kf_ate(blob, T, "sim3")[0], "scale": bk.scale, "loops_used": len(bk.loops), "status": c["status"],
             "cost_before": c["cost_before"], "cost_after": c["cost_after"], "seconds": dt,
             "n_loops_total": len(blob["loops"])}
 
@@ -194,7 +196,8 @@ def main() -> None:
     blob = load(args.capture)
     a0, f0 = kf_ate(blob, blob["T"])
     rel = relative_errors(blob)
-    rows = [{"variant": "captured poses (before the final BA)", "kf_ate_cm": 100 * a0, "last_kf_err_cm": 100 * f0}]
+    rows = [{"variant": "captured poses (before the final BA)", "kf_ate_cm": 100 * a0, "last_kf_err_cm": 100 * f0,
+             "kf_ate_sim3_cm": 100 * kf_ate(blob, blob["T"], "sim3")[0]}]
     for v in ["", *args.variant]:
         r = replay(blob, parse_variant(v))
         rows.append(r)
@@ -209,11 +212,12 @@ def main() -> None:
     if args.loop_rows:
         for r in rel.get("loop_rows", []):
             print(json.dumps(r, default=float))
-    print("| variant | kf ATE cm | last kf err cm | loops | cost before -> after |")
-    print("|---|---|---|---|---|")
+    print("| variant | kf ATE cm | last kf err cm | kf ATE sim3 cm | scale | loops | cost before -> after |")
+    print("|---|---|---|---|---|---|---|")
     for r in rows:
         cost = f"{r['cost_before']:.3g} -> {r['cost_after']:.3g}" if "cost_before" in r else "–"
-        print(f"| {r['variant']} | {r['kf_ate_cm']:.2f} | {r['last_kf_err_cm']:.2f} | {r.get('loops_used', '–')} | {cost} |")
+        print(f"| {r['variant']} | {r['kf_ate_cm']:.2f} | {r['last_kf_err_cm']:.2f} | {r['kf_ate_sim3_cm']:.2f} | "
+              f"{r.get('scale', 1.0):.5f} | {r.get('loops_used', '–')} | {cost} |")
     if args.log:
         with open(args.log, "a") as fh:
             fh.write(json.dumps({"capture": args.capture, "rows": rows, "relative": {k: v for k, v in rel.items()

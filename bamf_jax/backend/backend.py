@@ -111,6 +111,7 @@ class Backend:
         self._since_ba = 0
         self._pending_loops = 0
         self.peak_store_bytes = 0
+        self.scale = 1.0  # the metric scale the final optimisation estimated (final_scale), else 1
 
     # ------------------------------------------------------------------ store
     def _world(self, state) -> tuple:
@@ -339,25 +340,35 @@ class Backend:
         st = self.store
         t0 = time.perf_counter()
         rel, loop_edges = self._problem()
-        links = st.imu_links() if (self.inertial and self.cfg.imu_factors != "none") else []
-        if self.cfg.imu_factors == "gaps":
+        # The final optimisation in VIO with ``final_scale``: every IMU link, velocities and
+        # biases free, and the global scale free (see ``BackendConfig.final_scale``).
+        scale = kind == "final" and self.inertial and self.cfg.final_scale
+        mode = "all" if scale else self.cfg.imu_factors
+        links = st.imu_links() if (self.inertial and mode != "none") else []
+        if mode == "gaps":
             have = {(f.key_i, f.key_j) for f in st.factors if f.kind == "odometry"}
             links = [(i, j, p) for i, j, p in links if (st.keys[i], st.keys[j]) not in have]
         # "gaps": isolated factors, with the frontend's velocities and biases held (free, one
         # factor could take a gap's whole position error into the two velocities)
         imu = dict(links=links, v=st.v, bias=st.bias, gravity=self.gravity,
-                   hold_motion=self.cfg.imu_factors == "gaps") if links else None
-        res = optimize(self.rig, st.T_w_b, st.disps, rel, loop_edges, iters,
-                       self.cfg.gravity_information if self.inertial else None, linear_solver=self.cfg.linear_solver,
-                       imu=imu)
+                   hold_motion=mode == "gaps") if links else None
+        scale = scale and imu is not None
+        # The roll/pitch prior holds the frontend's gravity direction; with an IMU factor on
+        # every link the IMU observes it itself, and the prior would push its error into the scale
+        # and biases (room1 30 s replay: scale 0.988 with the prior, 0.995 without; truth 1.000).
+        prior = self.cfg.gravity_information if (self.inertial and not scale) else None
+        res = optimize(self.rig, st.T_w_b, st.disps, rel, loop_edges, iters, prior,
+                       linear_solver=self.cfg.linear_solver, imu=imu, free_scale=scale)
         dt = time.perf_counter() - t0
-        if res["status"] == 0 and np.all(np.isfinite(res["T_w_b"])):
+        ok = res["status"] == 0 and np.all(np.isfinite(res["T_w_b"])) and np.isfinite(res["scale"])
+        if ok:
             st.set_poses(res["T_w_b"])
             st.disps[:] = res["disps"]
             if imu is not None:
                 st.set_motion(res["v"], res["bias"])
+        self.scale = res["scale"] if ok else 1.0
         self.calls.append({"kind": kind, "keyframes": len(st), "relative_pose_factors": len(rel),
-                           "imu_factors": len(links),
+                           "imu_factors": len(links), "scale": res["scale"],
                            "loop_edges": 0 if loop_edges is None else len(loop_edges["ii"]), "seconds": dt,
                            "cost_before": float(res["cost"][0]), "cost_after": float(res["cost"][-1]),
                            "status": res["status"]})
@@ -396,6 +407,7 @@ class Backend:
         reprojection factor, the best estimate of their shape there is."""
         self.store.sync(self._world(state))
         m = len(self.store)
+        self.scale = 1.0
         if m > 1:
             before = self.store.T_w_b[-1].copy()
             self._run_ba(self.cfg.final_iters, "final")
@@ -404,6 +416,8 @@ class Backend:
             self.store.add(r, self._features(r))
         if m > 1 and len(self.store) > m:
             self.store.move_entries(m, R, t)
+        if self.scale != 1.0:  # the metric scale the IMU of the whole run gave (final_scale)
+            self.store.rescale(self.scale, self.store.T_w_b[0, 4:].copy())
         self.peak_store_bytes = max(self.peak_store_bytes, self.store.nbytes())
 
     # ------------------------------------------------------------------ outputs
@@ -428,6 +442,7 @@ class Backend:
             "ba_calls": len(self.calls),
             "ba_calls_detail": self.calls[-20:],
             "timing_s": dict(self.timing),
+            "final_scale": self.scale,
             "loop_flow": "classical (DIS, warm-started at the predicted reprojection)",
             "retrieval": None if self.vocab is None else {"vocabulary_words": self.vocab.size,
                                                           "vocabulary": self.vocab.source},

@@ -100,6 +100,19 @@ class BackendConfig:
     ``factor_cov_scale`` 100): the IMU factors are calibrated (χ² at the ground truth median 18
     per 15-dim factor) but the frontend's estimate, vision-dominated, violates them (median 57),
     so taking them all re-balances a good estimate (``benchmarks/bench_factor_nees.py --imu``)."""
+    final_scale: bool = True
+    """VIO: the final global optimisation also estimates the map's metric scale: IMU factors on
+    every link between stored keyframes (velocities and biases free), one free global scale
+    ``s`` that enters only them (``s · (p_j − p_i)``), and no roll/pitch prior (the IMU factors
+    observe gravity). The relative-pose factors keep the map's shape; the IMU of the whole run
+    sets its size, as ORB-SLAM3's full inertial BA refines the scale. Then the store, the
+    window's keyframes included, is scaled by ``s`` about the oldest keyframe. Why: on the
+    Hilti rig DIS biases the map's scale (40 s, 4 cameras, 256×192: VO 1.1% small, VIO 0.28%;
+    exact correspondences: 0.01%), and on exp06 140 s two thirds of the SE3 ATE is that scale
+    (keyframe ATE 2.99 cm, 0.96 cm after a Sim3 alignment), which loops cannot correct. Replays of
+    the final BA (``benchmarks/bench_pgo_replay.py``): Hilti 3.00 → 1.55 cm (s = 1.0022),
+    room1 30 s 1.42 → 1.30 cm (s = 0.995). The final call then ignores ``imu_factors`` (which
+    still sets the calls during the run)."""
     imu_bridge_sigmas: tuple[float, float, float] = (0.1, 0.05, 0.005)
     """VIO: (velocity m/s, accelerometer bias m/s², gyroscope bias rad/s) standard deviations of
     the state behind an IMU-predicted chain link in the χ² gate, where the frontend left no

@@ -41,18 +41,18 @@ from bamf_jax.slam.gauge import quat_to_matrix
 @functools.partial(jax.jit, static_argnames=("iters", "dense", "linear_solver"))
 def _solve(rig: Rig, T, disps, pose_fixed, disp_fixed, rel: RelPoseFactors, priors: PosePriors, edges: ReprojFactors,
            iters: int, dense: bool = False, linear_solver: str = "pcg", imu: ImuFactors | None = None, v=None,
-           bias=None, motion_fixed=None):
+           bias=None, motion_fixed=None, scale_fixed=True):
     cfg = BAConfig(iters=iters, lm=1e-5, ep=1e-6, linear_solver=linear_solver, cg_iters=500, cg_tol=1e-7,
                    inertial=imu is not None)
     st = BAState.create(jaxlie.SE3(T), disps, v=v, bias=bias, pose_fixed=pose_fixed, disp_fixed=disp_fixed,
-                        motion_fixed=motion_fixed)
+                        motion_fixed=motion_fixed, scale_fixed=scale_fixed)
     out, stats = solve(rig, st, Factors(reproj=edges, relpose=rel, priors=priors, imu=imu), cfg, dense)
-    return out.T_w_b.wxyz_xyz, out.disps, out.v, out.bias, stats.cost, stats.status
+    return out.T_w_b.wxyz_xyz, out.disps, out.v, out.bias, out.scale, stats.cost, stats.status
 
 
 def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edges: dict | None, iters: int,
              gravity_information: float | None = None, dense: bool = False, linear_solver: str = "pcg",
-             imu: dict | None = None) -> dict:
+             imu: dict | None = None, free_scale: bool = False) -> dict:
     """The semi-pose-graph BA of K keyframes.
 
     ``T_w_b`` (K, 7); ``disps`` (K, C, h, w); ``rel``: (i, j, T_ij (7,), Σ (6, 6)) with store
@@ -60,8 +60,10 @@ def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edg
     ``gravity_information``: VIO roll/pitch prior (None in VO); ``imu``: dict(links [(i, j,
     Preintegrated)], v (K, 3), bias (K, 6), gravity m/s², hold_motion: velocities and biases
     held at ``v``/``bias``, so that isolated factors constrain the poses) for IMU factors
-    (None: none). Returns
-    dict(T_w_b, disps, v, bias, cost (iters + 1,), status)."""
+    (None: none); ``free_scale``: with IMU factors, the global metric scale ``s`` is a variable
+    (it enters the IMU factors only, ``s · (p_j − p_i)``, so the relative-pose factors hold the
+    shape and the IMU over the whole store sets its size). Returns dict(T_w_b (in the input's
+    units: ``s ·`` positions are metric), disps, v, bias, scale, cost (iters + 1,), status)."""
     K = T_w_b.shape[0]
     Kc = next_pow2(K, 64)
     T = np.zeros((Kc, 7), np.float32)
@@ -129,9 +131,13 @@ def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edg
             motion_fixed[jj[: len(links)]] = False
         inertial = dict(imu=ImuFactors.create(ii, jj, pim, np.arange(M) < len(links), (0.0, 0.0, -float(imu["gravity"]))),
                         v=jnp.asarray(v), bias=jnp.asarray(b), motion_fixed=jnp.asarray(motion_fixed))
-    T_out, D_out, v_out, b_out, cost, status = jax.device_get(_solve(
+    if free_scale and not inertial:
+        raise ValueError("pgo.optimize: free_scale needs IMU factors (the scale enters only them)")
+    if inertial:
+        inertial["scale_fixed"] = jnp.asarray(not free_scale)
+    T_out, D_out, v_out, b_out, s_out, cost, status = jax.device_get(_solve(
         rig, jnp.asarray(T), jnp.asarray(D), jnp.asarray(pose_fixed), jnp.asarray(disp_fixed), rel_f, priors, edges,
         iters=iters, dense=dense, linear_solver=linear_solver, **inertial))
     return dict(T_w_b=np.asarray(T_out[:K], np.float64), disps=np.asarray(D_out[:K], np.float32),
-                v=np.asarray(v_out[:K], np.float64), bias=np.asarray(b_out[:K], np.float64),
+                v=np.asarray(v_out[:K], np.float64), bias=np.asarray(b_out[:K], np.float64), scale=float(s_out),
                 cost=np.asarray(cost), status=int(status))

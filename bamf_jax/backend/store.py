@@ -174,6 +174,21 @@ class KeyframeStore:
             self._T[k] = G.correct_pose(self._T[k], 1.0, R, t)
         self._v[start:n] = self._v[start:n] @ R.T
 
+    def rescale(self, s: float, center: np.ndarray) -> None:
+        """Every entry's map scaled by ``s`` about ``center`` (x ↦ center + s (x − center)):
+        positions, depth maps (inverse, ÷ s) and the relative-pose factors' translations (and
+        covariances); velocities and biases are metric already and stay; the loops' pixel
+        targets do not depend on the scale. Used once, after the final optimisation estimated
+        the metric scale (``BackendConfig.final_scale``)."""
+        n = len(self)
+        self._T[:n, 4:] = center + s * (self._T[:n, 4:] - center)
+        self._disps[:n] /= s
+        D = np.diag([s, s, s, 1.0, 1.0, 1.0])
+        for f in self.factors:
+            f.T_ij = f.T_ij.copy()
+            f.T_ij[4:] *= s
+            f.cov = D @ f.cov @ D
+
     def set_motion(self, v: np.ndarray, bias: np.ndarray) -> None:
         self._v[: len(self)] = v
         self._bias[: len(self)] = bias

@@ -720,6 +720,10 @@ def _result(seq, model, prep, flow, rec: Records, src: FrameSource, state, r: di
                 rr["T_w_b"] = P[k]
                 rr["disps"] = np.asarray(bk.store.disps[bk.store.index[k]])
         rec.poses.update(P)
+        if bk.scale != 1.0:  # the final optimisation rescaled the map (BackendConfig.final_scale):
+            for f in rec.frames:  # the frames' poses relative to their keyframes scale with it
+                f.T_ref_frame = f.T_ref_frame.copy()
+                f.T_ref_frame[4:] *= bk.scale
         wall += time.perf_counter() - t_final  # the final global optimisation is part of the run
     traj = fill_trajectory(rec, rec.former_keyframes)
     kf_pose, kf_ts = rec.keyframe_poses(), rec.keyframe_stamps()

@@ -243,7 +243,7 @@ def test_backend_uses_imu_factors_on_links_without_a_relative_pose_factor(mode):
                       "rel_T": (by_i[k] if has else np.array([1.0, 0, 0, 0, 0, 0, 0]))[None],
                       "rel_cov": np.diag([1e-6] * 6)[None], "rel_m": np.array([1000]),
                       "pim": links[min(k, 10)][2], "pim_valid": k < 11, "pim_key_j": k + 1})
-    bk._run_ba(6, "final")
+    bk._run_ba(6, "periodic")  # the online calls (the final one takes every link: final_scale)
     call = bk.calls[-1]
     err = np.linalg.norm(bk.store.T_w_b[:, 4:] - truth[:, 4:], axis=1)
     if mode == "gaps":
@@ -332,3 +332,57 @@ def test_finish_moves_the_window_rigidly_with_the_newest_stored_keyframe(inertia
         np.testing.assert_allclose(R1, R0, atol=1e-12)
         np.testing.assert_allclose(t1, t0, atol=1e-12)
     np.testing.assert_allclose(bk.store.v[8:], v[8:], atol=2e-3)
+
+
+@pytest.mark.parametrize("final_scale", [False, True])
+def test_final_scale_recovers_the_metric_scale_from_the_imu(final_scale):
+    """The frontend's map 4% too small (positions and relative-pose translations in its units,
+    the IMU metric, noise-free on a figure-eight): with ``final_scale`` the final optimisation
+    finds the scale from the IMU factors alone and every keyframe, the window's included, lands
+    on the truth, with depth maps divided by the same scale; without it the map stays small."""
+    from types import SimpleNamespace
+
+    from bamf_jax.backend import Backend, BackendConfig
+    from tests.backend import twin_scene as TS
+
+    truth, v, links, _, _ = _imu_gap_problem()
+    s_true, p0 = 1.04, truth[0, 4:]
+    small = truth.copy()
+    small[:, 4:] = p0 + (truth[:, 4:] - p0) / s_true
+    bk = Backend(BackendConfig(retrieval=False, final_scale=final_scale), TS.build_rig(), 1, 8, 8, inertial=True)
+    h, w = bk.store.h, bk.store.w
+
+    def record(k):
+        T_ij = L._compose(L._inverse(small[k]), small[k + 1]) if k < 11 else truth[0]
+        return {"key": k, "T_w_b": small[k], "v": v[k], "bias": np.zeros(6), "disps": np.full((1, h, w), 0.5),
+                "conf": np.ones((1, h, w)), "images": np.zeros((bk.store.cams, bk.store.H, bk.store.W), np.uint8),
+                "gauge_scale": 1.0, "gauge_R": np.array([1.0, 0, 0, 0]), "gauge_t": np.zeros(3),
+                "rel_valid": np.array([k < 11]), "rel_key_j": np.array([k + 1]), "rel_T": T_ij[None],
+                "rel_cov": np.diag([1e-6] * 6)[None], "rel_m": np.array([1000]),
+                "pim": links[min(k, 10)][2], "pim_valid": k < 11, "pim_key_j": k + 1}
+
+    for k in range(8):
+        bk.store.add(record(k))
+    state = SimpleNamespace(gauge_scale=1.0, gauge_R=np.array([1.0, 0, 0, 0]), gauge_t=np.zeros(3))
+    bk.finish([record(k) for k in range(8, 12)], state)
+    call = bk.calls[-1]
+    err = np.linalg.norm(np.stack(list(bk.poses().values()))[:, 4:] - truth[:, 4:], axis=1)
+    if final_scale:
+        assert call["imu_factors"] == 7 and call["status"] == 0  # every link among the 8 stored
+        np.testing.assert_allclose(bk.scale, s_true, rtol=2e-3)
+        assert bk.stats()["final_scale"] == bk.scale
+        assert err.max() < 0.01, err
+        np.testing.assert_allclose(bk.store.disps, 0.5 / bk.scale, rtol=1e-6)
+        f = bk.store.factors[3]  # the relative poses are metric now too
+        np.testing.assert_allclose(f.T_ij[4:], L._compose(L._inverse(truth[3]), truth[4])[4:], atol=2e-3)
+    else:
+        assert bk.scale == 1.0 and err.max() > 0.05, err
+        np.testing.assert_allclose(bk.store.disps, 0.5)
+
+
+def test_free_scale_needs_imu_factors():
+    rig = scene.make_rig(1)
+    T = np.tile(np.array([1.0, 0, 0, 0, 0, 0, 0]), (3, 1))
+    with pytest.raises(ValueError, match="free_scale"):
+        optimize(rig, T, np.ones((3, 1, scene.H, scene.W), np.float32), [(0, 1, T[0], np.eye(6))], None, 2,
+                 free_scale=True)
