@@ -7,7 +7,8 @@ The TUM-VI rig (stereo, real calibration) along a real TUM-VI room trajectory, r
 project's simulator; DIS flow. Each mode runs in this process, one after the other, on the
 same sequence: ``vo`` / ``vio`` are odometry, ``vo-slam`` / ``slam`` the same frontend plus
 the loop-closing backend. Printed per mode: frame ATE (SE3 alignment, every frame), keyframe
-ATE, the final-position error (the last frame's error after that alignment), keyframes, loops
+ATE, the final-position error (the last frame's error after that alignment), the frame ATE
+after a Sim3 alignment and its scale (how much of the error is the map's scale), keyframes, loops
 accepted / rejected (by reason), backend seconds per stage, store bytes per keyframe, wall
 time and peak RSS. One JSON line per mode is appended to ``benchmarks/logs/issue13/bench_slam.jsonl``.
 """
@@ -73,7 +74,9 @@ def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi", back
     wall = time.perf_counter() - t
     a = ate(res.trajectory, syn.frame_ground_truth, align_method="se3")
     k = ate(res.keyframes, syn.frame_ground_truth, align_method="se3")
+    s = ate(res.trajectory, syn.frame_ground_truth, align_method="sim3")
     out = {"mode": mode, "ate_m": a.stats.rmse, "ate_kf_m": k.stats.rmse, "final_err_m": float(a.errors[-1]),
+           "ate_sim3_m": s.stats.rmse, "sim3_scale": s.alignment.scale,
            "keyframes": res.stats["keyframes"], "frames": res.stats["frames"], "wall_s": wall,
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
     if rig == "hilti":
@@ -86,7 +89,7 @@ def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi", back
                    by_detector=b["loops_accepted_by_detector"], candidates_by=b["loop_candidates_by_detector"],
                    loops_detail=[((lp["t_a_ns"] - t0) * 1e-9, (lp["t_b_ns"] - t0) * 1e-9, lp["detector"],
                                   lp["distance_px"]) for lp in res.loops],
-                   frame_distance_threshold_px=b["frame_distance_threshold_px"],
+                   frame_distance_threshold_px=b["frame_distance_threshold_px"], final_scale=b["final_scale"],
                    last_ba=b["ba_calls_detail"][-1] if b["ba_calls_detail"] else None)
     return out
 
@@ -254,14 +257,14 @@ def main() -> None:
     h = args.size * 3 // 4 if args.rig == "hilti" else args.size
     print(f"\n{args.traj} from {args.offset:g} s, {args.duration:g} s, {args.size}x{h}, seed {args.seed}, "
           f"path {path:.1f} m")
-    print("| mode | frame ATE | kf ATE | final err | keyframes | loops (cand.) | backend s | wall s |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| mode | frame ATE | kf ATE | final err | Sim3 ATE (scale) | keyframes | loops (cand.) | backend s | wall s |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         bs = sum(r["backend_s"].values()) if "backend_s" in r else 0.0
         loops = f"{r['loops']} ({r['candidates']})" if "loops" in r else "–"
         hs = "" if not r.get("hilti") else f" Hilti score {r['hilti']['score']:.1f} ({r['hilti']['points']} points)"
         print(f"| {r['mode']} | {100 * r['ate_m']:.2f} cm | {100 * r['ate_kf_m']:.2f} cm | {100 * r['final_err_m']:.2f} cm | "
-              f"{r['keyframes']} | {loops} | {bs:.1f} | {r['wall_s']:.0f} |{hs}")
+              f"{100 * r['ate_sim3_m']:.2f} cm ({r['sim3_scale']:.4f}) | {r['keyframes']} | {loops} | {bs:.1f} | {r['wall_s']:.0f} |{hs}")
     for r in rows:  # an appearance loop's pair was not a frame-distance candidate: its induced flow
         app = np.array([d for *_, det, d in r.get("loops_detail", []) if det == "appearance"])  # was over the threshold
         if len(app):
