@@ -56,7 +56,7 @@ def hilti_score(res, syn) -> dict | None:
 
 
 def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi", backend_kw: dict | None = None,
-             slam_kw: dict | None = None) -> dict:
+             slam_kw: dict | None = None, flow: str = "classical") -> dict:
     from bamf_jax.backend import BackendConfig
     from bamf_jax.config import SlamConfig
     from bamf_jax.eval import ate
@@ -70,7 +70,7 @@ def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi", back
         cfg = SlamConfig.tumvi(image_size=(size, size), mode=front, **(slam_kw or {}))
     t = time.perf_counter()
     bcfg = None if not slam else BackendConfig(**{"retrieval": slam != "distance", **(backend_kw or {})})
-    res = run(syn.to_sequence(), cfg, flow="classical", progress=progress, backend=bcfg)
+    res = run(syn.to_sequence(), cfg, flow=flow, progress=progress, backend=bcfg)
     wall = time.perf_counter() - t
     a = ate(res.trajectory, syn.frame_ground_truth, align_method="se3")
     k = ate(res.keyframes, syn.frame_ground_truth, align_method="se3")
@@ -191,6 +191,9 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--modes", default="vo,vo-slam")
+    ap.add_argument("--flow", default="classical", choices=("classical", "oracle"),
+                    help="the frontend's correspondences: DIS, or exact ones from the simulator (which "
+                         "errors are the flow's)")
     ap.add_argument("--progress", action="store_true")
     ap.add_argument("--backend", action="append", default=[], metavar="FIELD=VALUE",
                     help="a BackendConfig field for the SLAM modes (repeatable), e.g. imu_factors=all")
@@ -247,8 +250,8 @@ def main() -> None:
     log = ROOT / "benchmarks" / "logs" / "issue13" / "bench_slam.jsonl"
     log.parent.mkdir(exist_ok=True)
     for m in modes:
-        r = run_mode(syn, m, args.size, args.progress, args.rig, backend_kw, slam_kw)
-        r.update(backend_kw=backend_kw if "slam" in m else None, slam_kw=slam_kw, traj=args.traj, offset_s=args.offset, duration_s=args.duration, size=args.size, seed=args.seed,
+        r = run_mode(syn, m, args.size, args.progress, args.rig, backend_kw, slam_kw, args.flow)
+        r.update(flow=args.flow, backend_kw=backend_kw if "slam" in m else None, slam_kw=slam_kw, traj=args.traj, offset_s=args.offset, duration_s=args.duration, size=args.size, seed=args.seed,
                  path_m=path, lazy=args.lazy, blockage=args.blockage, date=time.strftime("%Y-%m-%d %H:%M"))
         rows.append(r)
         with open(log, "a") as f:
