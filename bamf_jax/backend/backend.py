@@ -358,7 +358,8 @@ class Backend:
         # and biases (room1 30 s replay: scale 0.988 with the prior, 0.995 without; truth 1.000).
         prior = self.cfg.gravity_information if (self.inertial and not scale) else None
         res = optimize(self.rig, st.T_w_b, st.disps, rel, loop_edges, iters, prior,
-                       linear_solver=self.cfg.linear_solver, imu=imu, free_scale=scale)
+                       linear_solver=self.cfg.linear_solver, imu=imu, free_scale=scale,
+                       edge_capacity=self.cfg.loop_edge_capacity)
         dt = time.perf_counter() - t0
         ok = res["status"] == 0 and np.all(np.isfinite(res["T_w_b"])) and np.isfinite(res["scale"])
         if ok:

@@ -52,7 +52,7 @@ def _solve(rig: Rig, T, disps, pose_fixed, disp_fixed, rel: RelPoseFactors, prio
 
 def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edges: dict | None, iters: int,
              gravity_information: float | None = None, dense: bool = False, linear_solver: str = "pcg",
-             imu: dict | None = None, free_scale: bool = False) -> dict:
+             imu: dict | None = None, free_scale: bool = False, edge_capacity: int = 8) -> dict:
     """The semi-pose-graph BA of K keyframes.
 
     ``T_w_b`` (K, 7); ``disps`` (K, C, h, w); ``rel``: (i, j, T_ij (7,), Σ (6, 6)) with store
@@ -63,7 +63,13 @@ def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edg
     (None: none); ``free_scale``: with IMU factors, the global metric scale ``s`` is a variable
     (it enters the IMU factors only, ``s · (p_j − p_i)``, so the relative-pose factors hold the
     shape and the IMU over the whole store sets its size). Returns dict(T_w_b (in the input's
-    units: ``s ·`` positions are metric), disps, v, bias, scale, cost (iters + 1,), status)."""
+    units: ``s ·`` positions are metric), disps, v, bias, scale, cost (iters + 1,), status).
+
+    Shapes: the keyframes padded to a power of two (≥ 64), the relative-pose factors to
+    ``max(pow2, 4 ×`` that), the loop edges to ``edge_capacity`` (the backend's bound), so that
+    a growing store changes the program only when the keyframe capacity doubles: each new
+    program costs about 7 s on this CPU even from the persistent cache (tracing 1.9 s,
+    lowering 0.8 s, loading 4.4 s, Hilti 4 cameras), against 0.2–1 s for a call."""
     K = T_w_b.shape[0]
     Kc = next_pow2(K, 64)
     T = np.zeros((Kc, 7), np.float32)
@@ -75,7 +81,7 @@ def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edg
     pose_fixed[1:K] = False
     disp_fixed = np.ones((Kc,), bool)
 
-    R = next_pow2(len(rel), 64)
+    R = max(next_pow2(len(rel), 64), 4 * Kc)
     ri, rj = np.zeros((R,), np.int32), np.zeros((R,), np.int32)
     rT = np.zeros((R, 7), np.float32)
     rT[:, 0] = 1.0
@@ -98,17 +104,18 @@ def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edg
 
     C, h, w = disps.shape[1:]
     if loop_edges is not None and len(loop_edges["ii"]):
-        E = next_pow2(len(loop_edges["ii"]), 8)
         n = len(loop_edges["ii"])
+        E = next_pow2(max(n, edge_capacity), 8)
         pad = lambda x, v=0: np.concatenate([np.asarray(x), np.full((E - n,) + np.asarray(x).shape[1:], v, np.asarray(x).dtype)])
         edges = ReprojFactors.create(pad(loop_edges["ii"]), pad(loop_edges["jj"]), pad(loop_edges["ca"]),
                                      pad(loop_edges["cb"]), pad(loop_edges["target"].astype(np.float32)),
                                      pad(loop_edges["weight"].astype(np.float32)), np.arange(E) < n)
         disp_fixed[np.unique(np.concatenate([loop_edges["ii"]]))] = False
     else:
-        edges = ReprojFactors.create(np.zeros(8, np.int32), np.zeros(8, np.int32), np.zeros(8, np.int32),
-                                     np.zeros(8, np.int32), np.zeros((8, h, w, 2), np.float32),
-                                     np.zeros((8, h, w, 2), np.float32), np.zeros(8, bool))
+        E = next_pow2(edge_capacity, 8)
+        edges = ReprojFactors.create(np.zeros(E, np.int32), np.zeros(E, np.int32), np.zeros(E, np.int32),
+                                     np.zeros(E, np.int32), np.zeros((E, h, w, 2), np.float32),
+                                     np.zeros((E, h, w, 2), np.float32), np.zeros(E, bool))
     rel_f = RelPoseFactors.create(ri, rj, jaxlie.SE3(jnp.asarray(rT)), jnp.asarray(rinfo), rvalid)
     inertial = {}
     if imu is not None and imu["links"]:
