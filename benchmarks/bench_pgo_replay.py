@@ -61,6 +61,7 @@ def make_backend(blob: dict, cfg):
     bk.loops = [Loop(**lp) for lp in blob["loops"]]
     bk.calls, bk.timing, bk._since_ba, bk._pending_loops = [], {"semi_pose_graph_ba": 0.0, "final_ba": 0.0}, 0, 0
     bk.imu_bridged = 0
+    bk.scale, bk.scale_rejected = 1.0, None
     return bk
 
 
@@ -177,7 +178,10 @@ def replay(blob: dict, kw: dict) -> dict:
     a, fin = kf_ate(blob, T)
     c = bk.calls[-1]
     return {"variant": {**kw, "loops": loops, "max_loop_d2": max_d2, "window": window}, "kf_ate_cm": 100 * a,
-            "last_kf_err_cm": 100 * fin, "kf_ate_sim3_cm": 100 * kf_ate(blob, T, "sim3")[0], "scale": bk.scale, "loops_used": len(bk.loops), "status": c["status"],
+            "last_kf_err_cm": 100 * fin, "kf_ate_sim3_cm": 100 * kf_ate(blob, T, "sim3")[0], "scale": bk.scale,
+            "scale_estimate": (bk.scale_rejected or bk.calls[0]).get("scale"),
+            "scale_sigma": bk.scale_rejected["sigma"] if bk.scale_rejected else bk.calls[0].get("scale_sigma"),
+            "scale_rejected": bk.scale_rejected, "loops_used": len(bk.loops), "status": c["status"],
             "cost_before": c["cost_before"], "cost_after": c["cost_after"], "seconds": dt,
             "n_loops_total": len(blob["loops"])}
 
@@ -212,12 +216,13 @@ def main() -> None:
     if args.loop_rows:
         for r in rel.get("loop_rows", []):
             print(json.dumps(r, default=float))
-    print("| variant | kf ATE cm | last kf err cm | kf ATE sim3 cm | scale | loops | cost before -> after |")
+    print("| variant | kf ATE cm | last kf err cm | kf ATE sim3 cm | scale applied (estimate ± σ) | loops | cost before -> after |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         cost = f"{r['cost_before']:.3g} -> {r['cost_after']:.3g}" if "cost_before" in r else "–"
         print(f"| {r['variant']} | {r['kf_ate_cm']:.2f} | {r['last_kf_err_cm']:.2f} | {r['kf_ate_sim3_cm']:.2f} | "
-              f"{r.get('scale', 1.0):.5f} | {r.get('loops_used', '–')} | {cost} |")
+              f"{r.get('scale', 1.0):.5f} ({r.get('scale_estimate') or 1.0:.5f} ± {r.get('scale_sigma') or 0.0:.5f}) | "
+              f"{r.get('loops_used', '–')} | {cost} |")
     if args.log:
         with open(args.log, "a") as fh:
             fh.write(json.dumps({"capture": args.capture, "rows": rows, "relative": {k: v for k, v in rel.items()

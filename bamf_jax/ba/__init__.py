@@ -67,6 +67,7 @@ from bamf_jax.ba.solver import BAConfig as BAConfig
 from bamf_jax.ba.solver import BAStats as BAStats
 from bamf_jax.ba.solver import Status as Status
 from bamf_jax.ba.solver import gn_step as gn_step
+from bamf_jax.ba.solver import marginal_variance as marginal_variance
 from bamf_jax.ba.solver import solve as solve
 from bamf_jax.ba.solver import status_names as status_names
 from bamf_jax.ba.solver import total_cost as total_cost

@@ -196,8 +196,10 @@ def solve_reduced_pcg(
     iters: int,
     tol: float,
     dtype,
+    rhs: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Δx of the same damped reduced system as ``assemble_reduced`` + ``solve_reduced``, by
+    """Δx of the same damped reduced system as ``assemble_reduced`` + ``solve_reduced`` (or, with
+    ``rhs`` (D,), the solution of that system for this right-hand side instead of the factors'), by
     block-Jacobi preconditioned conjugate gradients on the factor blocks, never forming S:
     memory and each iteration's cost are linear in the number of blocks (pose graphs with
     thousands of keyframes, where the dense (D × D) Cholesky is cubic). ``iters`` CG
@@ -225,6 +227,8 @@ def solve_reduced_pcg(
         own, ot, (rows, cols, Y), n_pairs = schur_terms(t, d, num_depth_cameras, nb, pair_capacity)
         parts += [(own.idx, own.idx, own.H), (ot.idx, ot.idx, ot.H), (rows, cols, Y)]
         g = g.at[own.idx].add(own.g).at[ot.idx].add(ot.g)
+    if rhs is not None:
+        g = jnp.zeros((dim,), dtype).at[:out_dim].set(rhs.astype(dtype))
     free = ~fixed
     g = jnp.where(free, g, 0.0)
 

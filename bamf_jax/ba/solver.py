@@ -240,6 +240,33 @@ def gn_step(rig: Rig, state: BAState, factors: Factors, config: BAConfig, dense:
     return new, (cost, jnp.linalg.norm(dx), ok, n_valid, n_invalid, n_pairs, info.reshape(n, c, h, w))
 
 
+def marginal_variance(rig: Rig, state: BAState, factors: Factors, config: BAConfig, index: int) -> jax.Array:
+    """() ``(S⁻¹)[index, index]``: the marginal variance of one unknown of the reduced system
+    (keyframe states, the VIO scale at ``N·15``) under the factors linearised at ``state``, the
+    inverse depths eliminated (Schur), in the units the factors' information is in (their
+    covariances are what they claim), damping (``lm``, ``ep``) included. Zero for a fixed
+    unknown, NaN if the solve failed. One extra linear solve: PCG or Cholesky per
+    ``config.linear_solver``. Not jitted (call it inside a jitted function)."""
+    cfg = config
+    n, c, h, w = state.disps.shape
+    nb = block_size(cfg.inertial)
+    dim = system_size(n, cfg.inertial)
+    dtype = state.v.dtype
+    blocks, t, _ = _linearize(rig, state, factors, cfg)
+    fixed = fixed_mask(state, cfg.inertial)
+    e = jnp.zeros((dim,), dtype).at[index].set(1.0)
+    d = None
+    if t is not None:
+        d = schur.depth_terms(t, n * c, _eta(state, factors, cfg), jnp.repeat(state.disp_fixed, c))
+    if cfg.linear_solver == "pcg":
+        x, ok, _ = schur.solve_reduced_pcg(dim, nb, blocks, t, d, c, cfg.pair_capacity, cfg.lm, cfg.ep, fixed,
+                                           cfg.cg_iters, cfg.cg_tol, dtype, rhs=e)
+    else:
+        S, _, _ = schur.assemble_reduced(dim, blocks, t, d, c, nb, cfg.pair_capacity, cfg.lm, cfg.ep, dtype)
+        x, ok = schur.solve_reduced(S, e, fixed)
+    return jnp.where(ok, x[index], jnp.nan)
+
+
 @functools.partial(jax.jit, static_argnames=("config", "dense"))
 def solve(rig: Rig, state: BAState, factors: Factors, config: BAConfig = BAConfig(), dense: bool = False):
     """``config.iters`` damped Gauss-Newton iterations -> ``(state, BAStats)``.

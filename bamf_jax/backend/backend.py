@@ -112,6 +112,7 @@ class Backend:
         self._pending_loops = 0
         self.peak_store_bytes = 0
         self.scale = 1.0  # the metric scale the final optimisation estimated (final_scale), else 1
+        self.scale_rejected = None  # {scale, sigma} of a final scale estimate too uncertain to apply
 
     # ------------------------------------------------------------------ store
     def _world(self, state) -> tuple:
@@ -336,13 +337,13 @@ class Backend:
             loop_edges = None
         return rel, loop_edges
 
-    def _run_ba(self, iters: int, kind: str) -> None:
+    def _run_ba(self, iters: int, kind: str, allow_scale: bool = True) -> None:
         st = self.store
         t0 = time.perf_counter()
         rel, loop_edges = self._problem()
         # The final optimisation in VIO with ``final_scale``: every IMU link, velocities and
         # biases free, and the global scale free (see ``BackendConfig.final_scale``).
-        scale = kind == "final" and self.inertial and self.cfg.final_scale
+        scale = kind == "final" and self.inertial and self.cfg.final_scale and allow_scale
         mode = "all" if scale else self.cfg.imu_factors
         links = st.imu_links() if (self.inertial and mode != "none") else []
         if mode == "gaps":
@@ -362,6 +363,12 @@ class Backend:
                        edge_capacity=self.cfg.loop_edge_capacity)
         dt = time.perf_counter() - t0
         ok = res["status"] == 0 and np.all(np.isfinite(res["T_w_b"])) and np.isfinite(res["scale"])
+        if scale and not res["scale_sigma"] <= self.cfg.final_scale_max_sigma:
+            # The IMU does not observe the scale here (e.g. constant velocity): keep the
+            # frontend's and run the final optimisation as the online calls do.
+            self.scale_rejected = {"scale": res["scale"], "sigma": res["scale_sigma"]}
+            self.timing["final_ba"] += time.perf_counter() - t0
+            return self._run_ba(iters, kind, allow_scale=False)
         if ok:
             st.set_poses(res["T_w_b"])
             st.disps[:] = res["disps"]
@@ -369,7 +376,7 @@ class Backend:
                 st.set_motion(res["v"], res["bias"])
         self.scale = res["scale"] if ok else 1.0
         self.calls.append({"kind": kind, "keyframes": len(st), "relative_pose_factors": len(rel),
-                           "imu_factors": len(links), "scale": res["scale"],
+                           "imu_factors": len(links), "scale": res["scale"], "scale_sigma": res["scale_sigma"],
                            "loop_edges": 0 if loop_edges is None else len(loop_edges["ii"]), "seconds": dt,
                            "cost_before": float(res["cost"][0]), "cost_after": float(res["cost"][-1]),
                            "status": res["status"]})
@@ -444,6 +451,7 @@ class Backend:
             "ba_calls_detail": self.calls[-20:],
             "timing_s": dict(self.timing),
             "final_scale": self.scale,
+            "final_scale_rejected": self.scale_rejected,
             "loop_flow": "classical (DIS, warm-started at the predicted reprojection)",
             "retrieval": None if self.vocab is None else {"vocabulary_words": self.vocab.size,
                                                           "vocabulary": self.vocab.source},

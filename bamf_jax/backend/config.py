@@ -113,6 +113,14 @@ class BackendConfig:
     the final BA (``benchmarks/bench_pgo_replay.py``): Hilti 3.00 → 1.55 cm (s = 1.0022),
     room1 30 s 1.42 → 1.30 cm (s = 0.995). The final call then ignores ``imu_factors`` (which
     still sets the calls during the run)."""
+    final_scale_max_sigma: float = 0.002
+    """The final scale is applied only if its marginal standard deviation (``ba.marginal_variance``
+    at the solution) is at most this; otherwise the final optimisation runs again with the scale
+    held, as the calls during the run. Measured σ: 0.00013 on Hilti exp06 140 s and on room1
+    120 s; 0.009 on 3.5 s of a figure-eight; 0.021 on the 60 s corridor walk, whose nearly
+    constant velocity leaves the scale unobserved (its estimate ran to 0.23). σ comes from
+    factors whose covariances are overconfident (the Hilti estimate 1.0023 is 0.16% from the
+    scale the truth needs, about 12 σ), so it measures observability, not the error."""
     imu_bridge_sigmas: tuple[float, float, float] = (0.1, 0.05, 0.005)
     """VIO: (velocity m/s, accelerometer bias m/s², gyroscope bias rad/s) standard deviations of
     the state behind an IMU-predicted chain link in the χ² gate, where the frontend left no
@@ -133,6 +141,8 @@ class BackendConfig:
             raise ValueError(f"BackendConfig.imu_factors={self.imu_factors!r} must be 'all', 'gaps' or 'none'")
         if self.linear_solver not in ("pcg", "cholesky"):
             raise ValueError(f"BackendConfig.linear_solver={self.linear_solver!r} must be 'pcg' or 'cholesky'")
+        if not self.final_scale_max_sigma > 0:
+            raise ValueError(f"BackendConfig.final_scale_max_sigma={self.final_scale_max_sigma!r} must be > 0")
         if not self.factor_cov_scale > 0:
             raise ValueError(f"BackendConfig.factor_cov_scale={self.factor_cov_scale!r} must be > 0")
         for name in ("min_gap", "nms", "every", "min_interval"):

@@ -33,26 +33,29 @@ import jaxlie
 import numpy as np
 
 from bamf_jax.backend.loops import next_pow2
-from bamf_jax.ba import BAConfig, BAState, Factors, ImuFactors, PosePriors, ReprojFactors, RelPoseFactors, solve
+from bamf_jax.ba import (BAConfig, BAState, Factors, ImuFactors, PosePriors, ReprojFactors, RelPoseFactors,
+                         marginal_variance, solve)
 from bamf_jax.geometry import Rig
 from bamf_jax.slam.gauge import quat_to_matrix
 
 
-@functools.partial(jax.jit, static_argnames=("iters", "dense", "linear_solver"))
+@functools.partial(jax.jit, static_argnames=("iters", "dense", "linear_solver", "free_scale"))
 def _solve(rig: Rig, T, disps, pose_fixed, disp_fixed, rel: RelPoseFactors, priors: PosePriors, edges: ReprojFactors,
            iters: int, dense: bool = False, linear_solver: str = "pcg", imu: ImuFactors | None = None, v=None,
-           bias=None, motion_fixed=None, scale_fixed=True):
+           bias=None, motion_fixed=None, free_scale: bool = False, scale=1.0):
     cfg = BAConfig(iters=iters, lm=1e-5, ep=1e-6, linear_solver=linear_solver, cg_iters=500, cg_tol=1e-7,
                    inertial=imu is not None)
-    st = BAState.create(jaxlie.SE3(T), disps, v=v, bias=bias, pose_fixed=pose_fixed, disp_fixed=disp_fixed,
-                        motion_fixed=motion_fixed, scale_fixed=scale_fixed)
-    out, stats = solve(rig, st, Factors(reproj=edges, relpose=rel, priors=priors, imu=imu), cfg, dense)
-    return out.T_w_b.wxyz_xyz, out.disps, out.v, out.bias, out.scale, stats.cost, stats.status
+    st = BAState.create(jaxlie.SE3(T), disps, v=v, bias=bias, scale=scale, pose_fixed=pose_fixed,
+                        disp_fixed=disp_fixed, motion_fixed=motion_fixed, scale_fixed=not free_scale)
+    factors = Factors(reproj=edges, relpose=rel, priors=priors, imu=imu)
+    out, stats = solve(rig, st, factors, cfg, dense)
+    var = marginal_variance(rig, out, factors, cfg, T.shape[0] * 15) if free_scale else jnp.zeros((), T.dtype)
+    return out.T_w_b.wxyz_xyz, out.disps, out.v, out.bias, out.scale, var, stats.cost, stats.status
 
 
 def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edges: dict | None, iters: int,
              gravity_information: float | None = None, dense: bool = False, linear_solver: str = "pcg",
-             imu: dict | None = None, free_scale: bool = False, edge_capacity: int = 8) -> dict:
+             imu: dict | None = None, free_scale: bool = False, scale: float = 1.0, edge_capacity: int = 8) -> dict:
     """The semi-pose-graph BA of K keyframes.
 
     ``T_w_b`` (K, 7); ``disps`` (K, C, h, w); ``rel``: (i, j, T_ij (7,), Σ (6, 6)) with store
@@ -62,8 +65,11 @@ def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edg
     held at ``v``/``bias``, so that isolated factors constrain the poses) for IMU factors
     (None: none); ``free_scale``: with IMU factors, the global metric scale ``s`` is a variable
     (it enters the IMU factors only, ``s · (p_j − p_i)``, so the relative-pose factors hold the
-    shape and the IMU over the whole store sets its size). Returns dict(T_w_b (in the input's
-    units: ``s ·`` positions are metric), disps, v, bias, scale, cost (iters + 1,), status).
+    shape and the IMU over the whole store sets its size); ``scale``: its value (held unless
+    ``free_scale``; the start if free). Returns dict(T_w_b (in the input's
+    units: ``s ·`` positions are metric), disps, v, bias, scale, scale_sigma (its marginal
+    standard deviation at the solution, ``ba.marginal_variance``; 0 when held), cost (iters + 1,),
+    status).
 
     Shapes: the keyframes padded to a power of two (≥ 64), the relative-pose factors to
     ``max(pow2, 4 ×`` that), the loop edges to ``edge_capacity`` (the backend's bound), so that
@@ -136,15 +142,14 @@ def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edg
         if not imu.get("hold_motion", False):  # keyframe's too: only its pose is the gauge)
             motion_fixed[ii[: len(links)]] = False
             motion_fixed[jj[: len(links)]] = False
-        inertial = dict(imu=ImuFactors.create(ii, jj, pim, np.arange(M) < len(links), (0.0, 0.0, -float(imu["gravity"]))),
+        inertial = dict(scale=jnp.asarray(scale, jnp.float32), imu=ImuFactors.create(ii, jj, pim, np.arange(M) < len(links), (0.0, 0.0, -float(imu["gravity"]))),
                         v=jnp.asarray(v), bias=jnp.asarray(b), motion_fixed=jnp.asarray(motion_fixed))
     if free_scale and not inertial:
         raise ValueError("pgo.optimize: free_scale needs IMU factors (the scale enters only them)")
-    if inertial:
-        inertial["scale_fixed"] = jnp.asarray(not free_scale)
-    T_out, D_out, v_out, b_out, s_out, cost, status = jax.device_get(_solve(
+    T_out, D_out, v_out, b_out, s_out, s_var, cost, status = jax.device_get(_solve(
         rig, jnp.asarray(T), jnp.asarray(D), jnp.asarray(pose_fixed), jnp.asarray(disp_fixed), rel_f, priors, edges,
-        iters=iters, dense=dense, linear_solver=linear_solver, **inertial))
+        iters=iters, dense=dense, linear_solver=linear_solver, free_scale=free_scale, **inertial))
     return dict(T_w_b=np.asarray(T_out[:K], np.float64), disps=np.asarray(D_out[:K], np.float32),
                 v=np.asarray(v_out[:K], np.float64), bias=np.asarray(b_out[:K], np.float64), scale=float(s_out),
+                scale_sigma=float(np.sqrt(s_var)) if free_scale and s_var >= 0 else (np.nan if free_scale else 0.0),
                 cost=np.asarray(cost), status=int(status))

@@ -167,18 +167,27 @@ def test_store_moves_records_into_its_world():
         st.add(r1)
 
 
-def _imu_gap_problem():
-    """Exact synthetic ground truth: IMU samples of a C2 figure-eight (noise-free), preintegrated
-    between 12 keyframes 0.5 s apart; relative-pose factors on every link but 5 -> 6 (a 0.5 s
-    blackout); the keyframes after the gap start 0.4 m and 0.2 rad off."""
+def _constant_velocity(t):
+    """A walk along x at 1.2 m/s, heading and attitude constant: no acceleration at all."""
+    t = np.asarray(t, np.float64)
+    p = np.stack([1.2 * t, 0.0 * t, 1.4 + 0.0 * t], -1)
+    return np.broadcast_to(np.eye(3), (t.shape[0], 3, 3)).copy(), p
+
+
+def _imu_gap_problem(motion=None):
+    """Exact synthetic ground truth: IMU samples of a C2 figure-eight (or ``motion``: a pose
+    function of time), noise-free, preintegrated between 12 keyframes 0.5 s apart;
+    relative-pose factors on every link but 5 -> 6 (a 0.5 s blackout); the keyframes after the
+    gap start 0.4 m and 0.2 rad off."""
     from bamf_jax.imu import ImuNoise, preintegrate
     from bamf_jax.sim.imu import synthesize_imu
     from bamf_jax.sim.rigs import load_rig
     from bamf_jax.sim.trajectory import SplineTrajectory, parametric_motion
 
     calib = load_rig("tumvi")
-    spline = SplineTrajectory.from_function(parametric_motion("figure8", (0, 0, 1.4), (2.0, 1.5, 1.0),
-                                                              R_v_b=np.eye(3)), 6.5, 0.1)
+    if motion is None:
+        motion = parametric_motion("figure8", (0, 0, 1.4), (2.0, 1.5, 1.0), R_v_b=np.eye(3))
+    spline = SplineTrajectory.from_function(motion, 6.5, 0.1)
     imu_ts = np.arange(0, int(6.2e9), int(5e6), dtype=np.int64)
     syn = synthesize_imu(spline, imu_ts, 0, calib.imu, noise=False)
     t_s = imu_ts * 1e-9
@@ -334,6 +343,64 @@ def test_finish_moves_the_window_rigidly_with_the_newest_stored_keyframe(inertia
     np.testing.assert_allclose(bk.store.v[8:], v[8:], atol=2e-3)
 
 
+def _all_links(truth):
+    return [(k, k + 1, L._compose(L._inverse(truth[k]), truth[k + 1]), np.diag([1e-6] * 6)) for k in range(11)]
+
+
+def test_scale_marginal_variance_matches_the_profile_cost():
+    """The scale's marginal standard deviation the final optimisation reports (one extra linear
+    solve on the Schur complement) equals the curvature of the profile cost, J(s) = the optimum
+    of every other variable with the scale held at s, measured by re-optimising at 1 ± δ:
+    σ² = δ² / (J(1+δ) + J(1−δ) − 2 J(1)), on exact data (figure-eight, noise-free IMU)."""
+    truth, v, links, _, _ = _imu_gap_problem()
+    rig = scene.make_rig(1)
+    D = np.ones((12, 1, scene.H, scene.W), np.float32)
+    imu = dict(links=links, v=v, bias=np.zeros((12, 6)), gravity=9.81)
+    rel = _all_links(truth)
+    free = optimize(rig, truth, D, rel, None, iters=4, imu=imu, free_scale=True, linear_solver="cholesky")
+    pcg = optimize(rig, truth, D, rel, None, iters=4, imu=imu, free_scale=True)
+    assert abs(free["scale"] - 1.0) < 1e-3 and np.isfinite(free["scale_sigma"]) and free["scale_sigma"] > 0
+    np.testing.assert_allclose(pcg["scale_sigma"], free["scale_sigma"], rtol=0.02)
+    d = 0.01
+    J = {s: optimize(rig, truth, D, rel, None, iters=10, imu=imu, scale=s, linear_solver="cholesky")["cost"][-1]
+         for s in (1.0 - d, 1.0, 1.0 + d)}
+    ref = d / np.sqrt(J[1.0 + d] + J[1.0 - d] - 2 * J[1.0])
+    np.testing.assert_allclose(free["scale_sigma"], ref, rtol=0.05)
+    held = optimize(rig, truth, D, rel, None, iters=2, imu=imu)
+    assert held["scale"] == 1.0 and held["scale_sigma"] == 0.0
+
+
+def test_final_scale_is_not_applied_where_the_imu_does_not_observe_it():
+    """At constant velocity the IMU cannot tell the map's size (a larger map with faster
+    velocities fits it as well): the scale's σ is far above the bound, so the backend keeps the
+    frontend's scale and reruns the final optimisation as the online calls do."""
+    from types import SimpleNamespace
+
+    from bamf_jax.backend import Backend, BackendConfig
+    from tests.backend import twin_scene as TS
+
+    truth, v, links, _, _ = _imu_gap_problem(_constant_velocity)
+    small = truth.copy()
+    small[:, 4:] = truth[0, 4:] + (truth[:, 4:] - truth[0, 4:]) / 1.04
+    bk = Backend(BackendConfig(retrieval=False), TS.build_rig(), 1, 8, 8, inertial=True)
+    h, w = bk.store.h, bk.store.w
+    for k in range(12):
+        T_ij = L._compose(L._inverse(small[k]), small[k + 1]) if k < 11 else truth[0]
+        bk.store.add({"key": k, "T_w_b": small[k], "v": v[k], "bias": np.zeros(6), "disps": np.ones((1, h, w)),
+                      "conf": np.ones((1, h, w)), "images": np.zeros((bk.store.cams, bk.store.H, bk.store.W), np.uint8),
+                      "gauge_scale": 1.0, "gauge_R": np.array([1.0, 0, 0, 0]), "gauge_t": np.zeros(3),
+                      "rel_valid": np.array([k < 11]), "rel_key_j": np.array([k + 1]), "rel_T": T_ij[None],
+                      "rel_cov": np.diag([1e-6] * 6)[None], "rel_m": np.array([1000]),
+                      "pim": links[min(k, 10)][2], "pim_valid": k < 11, "pim_key_j": k + 1})
+    state = SimpleNamespace(gauge_scale=1.0, gauge_R=np.array([1.0, 0, 0, 0]), gauge_t=np.zeros(3))
+    bk.finish([], state)
+    rej = bk.stats()["final_scale_rejected"]
+    assert rej is not None and rej["sigma"] > 10 * bk.cfg.final_scale_max_sigma, rej
+    assert bk.scale == 1.0 and len(bk.calls) == 1 and bk.calls[0]["scale_sigma"] == 0.0
+    assert bk.calls[0]["imu_factors"] == 0  # "gaps": every link has its relative-pose factor
+    np.testing.assert_allclose(bk.store.T_w_b[:, 4:], small[:, 4:], atol=1e-4)  # the frontend's shape and size
+
+
 @pytest.mark.parametrize("final_scale", [False, True])
 def test_final_scale_recovers_the_metric_scale_from_the_imu(final_scale):
     """The frontend's map 4% too small (positions and relative-pose translations in its units,
@@ -349,7 +416,8 @@ def test_final_scale_recovers_the_metric_scale_from_the_imu(final_scale):
     s_true, p0 = 1.04, truth[0, 4:]
     small = truth.copy()
     small[:, 4:] = p0 + (truth[:, 4:] - p0) / s_true
-    bk = Backend(BackendConfig(retrieval=False, final_scale=final_scale), TS.build_rig(), 1, 8, 8, inertial=True)
+    bk = Backend(BackendConfig(retrieval=False, final_scale=final_scale, final_scale_max_sigma=0.05), TS.build_rig(), 1, 8,
+                 8, inertial=True)  # 3.5 s of a figure-eight: σ 0.009 (a 140 s Hilti run: 0.00013)
     h, w = bk.store.h, bk.store.w
 
     def record(k):
@@ -370,7 +438,8 @@ def test_final_scale_recovers_the_metric_scale_from_the_imu(final_scale):
     if final_scale:
         assert call["imu_factors"] == 7 and call["status"] == 0  # every link among the 8 stored
         np.testing.assert_allclose(bk.scale, s_true, rtol=2e-3)
-        assert bk.stats()["final_scale"] == bk.scale
+        assert bk.stats()["final_scale"] == bk.scale and bk.stats()["final_scale_rejected"] is None
+        assert 0 < call["scale_sigma"] <= bk.cfg.final_scale_max_sigma, call["scale_sigma"]
         assert err.max() < 0.01, err
         np.testing.assert_allclose(bk.store.disps, 0.5 / bk.scale, rtol=1e-6)
         f = bk.store.factors[3]  # the relative poses are metric now too
