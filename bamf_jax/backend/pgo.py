@@ -13,7 +13,9 @@ edges (the others are held and cost nothing: their Schur terms are exactly zero)
   IMU preintegration factors between consecutive stored keyframes that have them (after the
   IMU initialisation) that the caller passes (``BackendConfig.imu_factors``), with the
   velocities and biases they touch free or held (``hold_motion``); the metric scale is fixed
-  (it is 1 after the initialisation).
+  (it is 1 after the initialisation), except in the backend's final call
+  (``BackendConfig.final_scale``): IMU factors on every link, the scale free, its marginal σ
+  returned so the caller applies it only where the IMU observes it.
 
 Gauge: the oldest stored keyframe's pose is fixed. One ``ba.solve`` call: the depths of the
 loop edges eliminated by the Schur complement, the reduced 6K × 6K system solved by
