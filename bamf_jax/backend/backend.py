@@ -343,8 +343,8 @@ class Backend:
         rel, loop_edges = self._problem()
         # The final optimisation in VIO with ``final_scale``: every IMU link, velocities and
         # biases free, and the global scale free (see ``BackendConfig.final_scale``).
-        scale = kind == "final" and self.inertial and self.cfg.final_scale and allow_scale
-        mode = "all" if scale else self.cfg.imu_factors
+        free_scale = kind == "final" and self.inertial and self.cfg.final_scale and allow_scale
+        mode = "all" if free_scale else self.cfg.imu_factors
         links = st.imu_links() if (self.inertial and mode != "none") else []
         if mode == "gaps":
             have = {(f.key_i, f.key_j) for f in st.factors if f.kind == "odometry"}
@@ -353,17 +353,17 @@ class Backend:
         # factor could take a gap's whole position error into the two velocities)
         imu = dict(links=links, v=st.v, bias=st.bias, gravity=self.gravity,
                    hold_motion=mode == "gaps") if links else None
-        scale = scale and imu is not None
+        free_scale = free_scale and imu is not None
         # The roll/pitch prior holds the frontend's gravity direction; with an IMU factor on
         # every link the IMU observes it itself, and the prior would push its error into the scale
         # and biases (room1 30 s replay: scale 0.988 with the prior, 0.995 without; truth 1.000).
-        prior = self.cfg.gravity_information if (self.inertial and not scale) else None
+        prior = self.cfg.gravity_information if (self.inertial and not free_scale) else None
         res = optimize(self.rig, st.T_w_b, st.disps, rel, loop_edges, iters, prior,
-                       linear_solver=self.cfg.linear_solver, imu=imu, free_scale=scale,
+                       linear_solver=self.cfg.linear_solver, imu=imu, free_scale=free_scale,
                        edge_capacity=self.cfg.loop_edge_capacity)
         dt = time.perf_counter() - t0
         ok = res["status"] == 0 and np.all(np.isfinite(res["T_w_b"])) and np.isfinite(res["scale"])
-        if scale and not res["scale_sigma"] <= self.cfg.final_scale_max_sigma:
+        if free_scale and not res["scale_sigma"] <= self.cfg.final_scale_max_sigma:
             # The IMU does not observe the scale here (e.g. constant velocity): keep the
             # frontend's and run the final optimisation as the online calls do.
             self.scale_rejected = {"scale": res["scale"], "sigma": res["scale_sigma"]}

@@ -144,8 +144,9 @@ def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edg
         if not imu.get("hold_motion", False):  # keyframe's too: only its pose is the gauge)
             motion_fixed[ii[: len(links)]] = False
             motion_fixed[jj[: len(links)]] = False
-        inertial = dict(scale=jnp.asarray(scale, jnp.float32), imu=ImuFactors.create(ii, jj, pim, np.arange(M) < len(links), (0.0, 0.0, -float(imu["gravity"]))),
-                        v=jnp.asarray(v), bias=jnp.asarray(b), motion_fixed=jnp.asarray(motion_fixed))
+        inertial = dict(imu=ImuFactors.create(ii, jj, pim, np.arange(M) < len(links), (0.0, 0.0, -float(imu["gravity"]))),
+                        v=jnp.asarray(v), bias=jnp.asarray(b), motion_fixed=jnp.asarray(motion_fixed),
+                        scale=jnp.asarray(scale, jnp.float32))
     if free_scale and not inertial:
         raise ValueError("pgo.optimize: free_scale needs IMU factors (the scale enters only them)")
     T_out, D_out, v_out, b_out, s_out, s_var, cost, status = jax.device_get(_solve(
