@@ -113,14 +113,16 @@ class BackendConfig:
     the final BA (``benchmarks/bench_pgo_replay.py``): Hilti 3.00 → 1.55 cm (s = 1.0022),
     room1 30 s 1.42 → 1.30 cm (s = 0.995). The final call then ignores ``imu_factors`` (which
     still sets the calls during the run)."""
-    final_scale_max_sigma: float = 0.002
+    final_scale_max_sigma: float = 0.0005
     """The final scale is applied only if its marginal standard deviation (``ba.marginal_variance``
     at the solution) is at most this; otherwise the final optimisation runs again with the scale
-    held, as the calls during the run. Measured σ: 0.00013 on Hilti exp06 140 s and on room1
-    120 s; 0.009 on 3.5 s of a figure-eight; 0.021 on the 60 s corridor walk, whose nearly
-    constant velocity leaves the scale unobserved (its estimate ran to 0.23). σ comes from
-    factors whose covariances are overconfident (the Hilti estimate 1.0023 is 0.16% from the
-    scale the truth needs, about 12 σ), so it measures observability, not the error."""
+    held, as the calls during the run. σ comes from factors whose covariances are overconfident
+    (the Hilti estimate 1.0023 is 0.16% from the scale the truth needs, about 12 σ), so it
+    measures observability, not the error. Measured (estimate, σ, effect on the frame ATE):
+    Hilti exp06 140 s 1.0023, 0.00013, 3.1 → 1.6 cm; room1 120 s 0.9994, 0.00013; figure-eight
+    120 s 0.9951, 0.00032, 0.80 → 0.49 cm (the truth needed 0.9950); the 8 s demo 1.0056,
+    0.0009, 0.40 → 0.53 cm (wrong: 4 s of IMU after the initialisation), hence the bound; the
+    60 s corridor walk, nearly constant velocity, σ 0.021 (the estimate ran to 0.23)."""
     imu_bridge_sigmas: tuple[float, float, float] = (0.1, 0.05, 0.005)
     """VIO: (velocity m/s, accelerometer bias m/s², gyroscope bias rad/s) standard deviations of
     the state behind an IMU-predicted chain link in the χ² gate, where the frontend left no

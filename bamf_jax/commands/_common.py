@@ -163,5 +163,13 @@ def print_summary(result, paths, gt=None) -> None:
               f"{b['ba_calls']} semi-pose-graph BAs over up to {b['keyframes_stored']} keyframes; seconds: "
               + ", ".join(f"{k} {v:.1f}" for k, v in bt.items())
               + f"; store {b['store_bytes_per_keyframe'] / 1024:.0f} KiB per keyframe")
+        last = (b.get("ba_calls_detail") or [{}])[-1]
+        if b.get("final_scale", 1.0) != 1.0:
+            print(f"backend: map scale from the IMU of the whole run {b['final_scale']:.5f} "
+                  f"(σ {last.get('scale_sigma', float('nan')):.5f}), applied")
+        elif b.get("final_scale_rejected"):
+            r = b["final_scale_rejected"]
+            print(f"backend: map scale from the IMU {r['scale']:.5f} not applied: σ {r['sigma']:.5f} above the bound "
+                  "(the IMU barely observes it on this run)")
     for name, p in paths.items():
         print(f"  {name:<15} {p}")

@@ -202,3 +202,26 @@ def test_publication_replaces_the_whole_set(tmp_path):
         with atomic_dir(out) as tmp:
             pass
     assert leftover_temporaries(out) == []
+
+
+def test_summary_says_whether_the_final_scale_was_applied(capsys):
+    """The run's summary names the backend's metric scale, applied or (with its σ) not."""
+    from types import SimpleNamespace
+
+    from bamf_jax.commands._common import print_summary
+
+    def stats(**backend):
+        b = {"loops_rejected": {}, "timing_s": {"final_ba": 1.0}, "loops_accepted": 0, "loop_candidates": 0,
+             "ba_calls": 1, "keyframes_stored": 10, "store_bytes_per_keyframe": 2048,
+             "loops_accepted_by_detector": {}, "final_scale": 1.0, "final_scale_rejected": None,
+             "ba_calls_detail": [{"scale_sigma": 0.0}], **backend}
+        return SimpleNamespace(stats={"frames": 10, "keyframes": 5, "keyframe_ratio": 0.5, "fps": 1.0,
+                                      "peak_memory_mb": 1.0, "timing_ms_per_frame": {"device": 1.0}, "mode": "vio",
+                                      "imu_initialized": False, "events": {"imu_init_ok": 1}, "backend": b})
+
+    print_summary(stats(final_scale=1.0023, ba_calls_detail=[{"scale_sigma": 0.00013}]), {})
+    assert "map scale from the IMU of the whole run 1.00230 (σ 0.00013), applied" in capsys.readouterr().out
+    print_summary(stats(final_scale_rejected={"scale": 0.23, "sigma": 0.021}), {})
+    assert "0.23000 not applied: σ 0.02100" in capsys.readouterr().out
+    print_summary(stats(), {})
+    assert "map scale" not in capsys.readouterr().out
