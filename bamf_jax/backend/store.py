@@ -26,6 +26,14 @@ import numpy as np
 from bamf_jax.slam import gauge as G
 
 
+def _scaled(T_ij: np.ndarray, cov: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
+    """A relative pose (wxyz_xyz) and its [v, ω] covariance in a world scaled by ``s`` (new arrays)."""
+    T = np.array(T_ij, np.float64)
+    T[4:] *= s
+    D = np.diag([s, s, s, 1.0, 1.0, 1.0])
+    return T, D @ cov @ D
+
+
 @dataclasses.dataclass
 class RelFactor:
     """T_ij (body j in body i, wxyz_xyz; metric in the store's world) and its covariance in
@@ -137,13 +145,11 @@ class KeyframeStore:
                     bow[: self._bow.shape[0]] = self._bow
                 self._bow = bow
             self._bow[k] = features.bow
-        D = np.diag([s, s, s, 1.0, 1.0, 1.0])
         valid = np.atleast_1d(np.asarray(r["rel_valid"]))
         for k in np.flatnonzero(valid):
-            T_ij = np.asarray(r["rel_T"], np.float64).reshape(-1, 7)[k].copy()
-            T_ij[4:] *= s
-            cov = np.asarray(r["rel_cov"], np.float64).reshape(-1, 6, 6)[k]
-            self.factors.append(RelFactor(key, int(np.atleast_1d(r["rel_key_j"])[k]), T_ij, D @ cov @ D,
+            T_ij, cov = _scaled(np.asarray(r["rel_T"], np.float64).reshape(-1, 7)[k],
+                                np.asarray(r["rel_cov"], np.float64).reshape(-1, 6, 6)[k], s)
+            self.factors.append(RelFactor(key, int(np.atleast_1d(r["rel_key_j"])[k]), T_ij, cov,
                                           int(np.atleast_1d(r["rel_m"])[k])))
 
     def sync(self, world) -> None:
@@ -156,13 +162,15 @@ class KeyframeStore:
         for k in range(n):
             self._T[k] = G.correct_pose(self._T[k], s, R, t)
         self._v[:n] = s * self._v[:n] @ R.T
-        self._disps[:n] /= s
-        D = np.diag([s, s, s, 1.0, 1.0, 1.0])
-        for f in self.factors:
-            f.T_ij = f.T_ij.copy()
-            f.T_ij[4:] *= s
-            f.cov = D @ f.cov @ D
+        self._scale_map(s)
         self.world = world
+
+    def _scale_map(self, s: float) -> None:
+        """The scale-dependent parts besides the poses: depth maps (inverse, ÷ s) and the
+        relative-pose factors' translations and covariances."""
+        self._disps[: len(self)] /= s
+        for f in self.factors:
+            f.T_ij, f.cov = _scaled(f.T_ij, f.cov, s)
 
     def set_poses(self, T: np.ndarray) -> None:
         self._T[: len(self)] = T
@@ -182,12 +190,7 @@ class KeyframeStore:
         the metric scale (``BackendConfig.final_scale``)."""
         n = len(self)
         self._T[:n, 4:] = center + s * (self._T[:n, 4:] - center)
-        self._disps[:n] /= s
-        D = np.diag([s, s, s, 1.0, 1.0, 1.0])
-        for f in self.factors:
-            f.T_ij = f.T_ij.copy()
-            f.T_ij[4:] *= s
-            f.cov = D @ f.cov @ D
+        self._scale_map(s)
 
     def set_motion(self, v: np.ndarray, bias: np.ndarray) -> None:
         self._v[: len(self)] = v
