@@ -8,8 +8,8 @@ into the executable. So the step with the DIS provider was compiled anew in ever
 custom call names its target instead; XLA resolves the name when the executable is built or
 loaded, so the program is cached like any other and this process's handler serves it.
 
-The handler implements the XLA FFI C API (``xla/ffi/api/c_api.h``, API version 0.3, shipped
-under ``jax.ffi.include_dir()``) with ``ctypes``: it answers XLA's metadata query, does
+The handler implements the XLA FFI C API (``xla/ffi/api/c_api.h``, API versions 0.3 to 0.5,
+shipped under ``jax.ffi.include_dir()``) with ``ctypes``: it answers XLA's metadata query, does
 nothing in the stages before EXECUTE, and in EXECUTE reads its operands as numpy views of
 the device (host) buffers, calls the bound Python function and copies its results into the
 result buffers. ctypes takes the GIL for the call; JAX releases it while a program runs.
@@ -34,12 +34,17 @@ so the CPU program holds no host callback and is still written to the persistent
 manager ``force_callback()`` forces the callback path on every platform, for tests; a jit
 cache does not see the mode, so a program traced before keeps its path.
 
-Versions. The structures below were checked against jax 0.10.2 / jaxlib 0.10.2 (FFI API
-0.3). A test compares ``_API_VERSION`` with ``XLA_FFI_API_MAJOR/MINOR`` of the installed
-header and the structure sizes with its ``*_STRUCT_SIZE``; at run time the handler reads the
+Versions. The structures below were checked against the headers of jaxlib 0.10.2 (FFI API
+0.3), 0.11.2 (0.4) and 0.12.1 (0.5): between them only names changed (``Extension_Base``
+became ``InternalExtension``, ``ExecutionContext`` ``InvokeContext``), a stage was added
+after EXECUTE and functions were appended to the API table; the call frame, buffers,
+argument lists, the metadata extension and the data type codes kept their layout. The suite
+passed on 0.10.2 and on 0.12.1 (``benchmarks/RESULTS.md``, "A supported JAX range"). A test
+asks that the installed header's ``XLA_FFI_API_MAJOR/MINOR`` is one of ``_API_VERSIONS`` and
+compares the structure sizes with its ``*_STRUCT_SIZE``; at run time the handler reads the
 version XLA passes in the call frame (``XLA_FFI_CallFrame.api->api_version``) and the
 ``struct_size`` of what it reads, and refuses (the exception policy above) what it was not
-written for.
+checked against. The metadata answer states 0.3, the oldest: the subset these bindings use.
 """
 
 from __future__ import annotations
@@ -99,7 +104,8 @@ class _MetadataExt(C.Structure):
     _fields_ = [("base", _ExtBase), ("metadata", C.POINTER(_Metadata))]
 
 
-_API_VERSION = (0, 3)  # XLA_FFI_API_MAJOR / MINOR of the headers these structures follow
+# XLA_FFI_API_MAJOR / MINOR of the headers these structures were checked against (module doc).
+_API_VERSIONS = ((0, 3), (0, 4), (0, 5))
 _EXT_METADATA = 1  # XLA_FFI_Extension_Metadata
 _STAGE_EXECUTE = 3  # XLA_FFI_ExecutionStage_EXECUTE
 _ARG_BUFFER = 1  # XLA_FFI_ArgType_BUFFER / XLA_FFI_RetType_BUFFER
@@ -128,7 +134,7 @@ def _view(ptr) -> np.ndarray:
     b = C.cast(ptr, C.POINTER(_Buffer)).contents
     if b.struct_size != C.sizeof(_Buffer):
         raise RuntimeError(f"host_call: XLA passed a buffer of {b.struct_size} bytes, these bindings follow "
-                           f"FFI API {_API_VERSION} ({C.sizeof(_Buffer)} bytes)")
+                           f"FFI API {_API_VERSIONS[0]} ({C.sizeof(_Buffer)} bytes)")
     if b.dtype not in _DTYPES:
         raise TypeError(f"host_call: XLA dtype code {b.dtype} is not supported")
     shape = tuple(int(b.dims[k]) for k in range(b.rank))
@@ -174,7 +180,7 @@ def _frame_api_version(f: _CallFrame) -> tuple[int, int]:
     v = api.api_version
     if v.struct_size != C.sizeof(_ApiVersion):
         raise RuntimeError(f"XLA passed an API version struct of {v.struct_size} bytes, these bindings follow "
-                           f"FFI API {_API_VERSION} ({C.sizeof(_ApiVersion)} bytes)")
+                           f"FFI API {_API_VERSIONS[0]} ({C.sizeof(_ApiVersion)} bytes)")
     return int(v.major), int(v.minor)
 
 
@@ -184,7 +190,7 @@ def _make_handler(name: str):
         if f.ext and f.ext.contents.type == _EXT_METADATA:
             md = C.cast(f.ext, C.POINTER(_MetadataExt)).contents.metadata.contents
             md.api_version.struct_size = C.sizeof(_ApiVersion)
-            md.api_version.major, md.api_version.minor = _API_VERSION
+            md.api_version.major, md.api_version.minor = _API_VERSIONS[0]
             md.traits = 0
             return
         if f.stage != _STAGE_EXECUTE:
@@ -193,16 +199,16 @@ def _make_handler(name: str):
         try:
             if f.struct_size != _FRAME_SIZE:
                 raise RuntimeError(f"XLA passed a call frame of {f.struct_size} bytes, these bindings follow "
-                                   f"FFI API {_API_VERSION} ({_FRAME_SIZE} bytes)")
+                                   f"FFI API {_API_VERSIONS[0]} ({_FRAME_SIZE} bytes)")
             version = _frame_api_version(f)
             _api_seen[:] = [version]
             if f.rets.struct_size == C.sizeof(_Seq) == f.args.struct_size:  # a layout to fill NaN into
                 outs = [_view(f.rets.ptrs[k]) for k in range(f.rets.size)]
-            if version != _API_VERSION:
-                raise RuntimeError(f"XLA runs FFI API {version}, these bindings were written for {_API_VERSION}")
+            if version not in _API_VERSIONS:
+                raise RuntimeError(f"XLA runs FFI API {version}, these bindings were checked against {_API_VERSIONS}")
             if not outs and f.rets.size:
                 raise RuntimeError(f"XLA passed results of {f.rets.struct_size} bytes, these bindings follow "
-                                   f"FFI API {_API_VERSION} ({C.sizeof(_Seq)} bytes)")
+                                   f"FFI API {_API_VERSIONS[0]} ({C.sizeof(_Seq)} bytes)")
             if any(f.args.types[k] != _ARG_BUFFER for k in range(f.args.size)):
                 raise RuntimeError("only buffer operands are supported")
             args = [_view(f.args.ptrs[k]) for k in range(f.args.size)]

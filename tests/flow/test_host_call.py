@@ -223,11 +223,11 @@ _SIZES = {
 
 
 def test_the_bindings_follow_the_installed_ffi_header():
-    """``_API_VERSION`` is the header's XLA_FFI_API_MAJOR/MINOR; if jaxlib moves on, re-check
-    the ctypes structures against its c_api.h and update the versions in the module doc."""
+    """The header's XLA_FFI_API_MAJOR/MINOR is one of ``_API_VERSIONS``; if jaxlib moves on,
+    re-check the ctypes structures against its c_api.h and update the versions in the module doc."""
     text = _HEADER.read_text()
     major, minor = (int(re.search(rf"#define XLA_FFI_API_{k} (\d+)", text).group(1)) for k in ("MAJOR", "MINOR"))
-    assert host_call._API_VERSION == (major, minor), f"{_HEADER} is FFI API {(major, minor)}"
+    assert (major, minor) in host_call._API_VERSIONS, f"{_HEADER} is FFI API {(major, minor)}"
     for name in _SIZES:
         assert f"XLA_FFI_DEFINE_STRUCT_TRAITS({name}," in text, name
 
@@ -252,8 +252,8 @@ def test_the_run_time_api_version_is_the_headers_and_another_is_refused(monkeypa
     text = _HEADER.read_text()
     assert host_call.api_version_seen() == tuple(
         int(re.search(rf"#define XLA_FFI_API_{k} (\d+)", text).group(1)) for k in ("MAJOR", "MINOR"))
-    monkeypatch.setattr(host_call, "_API_VERSION", (0, 99))
+    monkeypatch.setattr(host_call, "_API_VERSIONS", ((0, 99),))
     y, _ = jax.jit(lambda x, s: _call(x * 1, s))(x, s)
     assert np.isnan(np.asarray(y)).all()
-    with pytest.raises(RuntimeError, match=r"written for \(0, 99\)"):
+    with pytest.raises(RuntimeError, match=r"checked against \(\(0, 99\),\)"):
         host_call.raise_pending()
