@@ -3,7 +3,8 @@
 Why not ``jax.pure_callback``: JAX never writes an executable that holds host callbacks to
 its persistent compilation cache (``jax/_src/compiler.py``, ``_cache_write``: "Not writing
 persistent cache entry ... because it uses host callbacks"), because the callbacks are baked
-into the executable. So the step with the DIS provider was compiled anew in every process:
+into the executable (JAX 0.12 lifts this: there the callback path is cached too, tested). So,
+on JAX 0.10 and 0.11, the step with the DIS provider was compiled anew in every process:
 53 s of a 20 s Hilti run on the 2-core development machine (``benchmarks/RESULTS.md``). A
 custom call names its target instead; XLA resolves the name when the executable is built or
 loaded, so the program is cached like any other and this process's handler serves it.

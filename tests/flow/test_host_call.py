@@ -149,8 +149,9 @@ def _child(cache, kind):
 
 def test_the_program_is_loaded_from_the_persistent_cache_in_a_new_process(tmp_path):
     """The reason for custom calls: the program is written to the cache and a second process
-    loads it (and its call reaches that process's function); with ``jax.pure_callback`` it is
-    never written."""
+    loads it (and its call reaches that process's function). With ``jax.pure_callback`` JAX
+    before 0.12 never writes it; 0.12 does (checked: both ways the second process computes
+    the same value, and the step program is a cache hit exactly when it was written)."""
     expect = ((((8.0 + 1) * 0.5) + 1) * 0.5 + 1) * 0.5
 
     def entries(d):
@@ -161,11 +162,13 @@ def test_the_program_is_loaded_from_the_persistent_cache_in_a_new_process(tmp_pa
     y2, hits2 = _child(tmp_path / "ffi", "ffi")
     assert y1 == y2 == pytest.approx(expect)
     y3, _ = _child(tmp_path / "cb", "callback")
-    _, cb_hits2 = _child(tmp_path / "cb", "callback")
-    assert y3 == pytest.approx(expect)
-    assert entries(tmp_path / "cb") == [], "JAX started caching host callbacks: host_call may no longer be needed"
-    # the helper programs (jnp.full, ...) hit in both; the step program only with custom calls
-    assert hits2 == cb_hits2 + 1 and hits1 == 0
+    y4, cb_hits2 = _child(tmp_path / "cb", "callback")
+    assert y3 == y4 == pytest.approx(expect)
+    cb_cached = bool(entries(tmp_path / "cb"))
+    if tuple(int(v) for v in jax.__version__.split(".")[:2]) < (0, 12):
+        assert not cb_cached, "JAX started caching host callbacks: host_call may no longer be needed"
+    # the helper programs (jnp.full, ...) hit in both; the step program with custom calls always
+    assert hits1 == 0 and hits2 == cb_hits2 + (0 if cb_cached else 1)
 
 
 def test_the_in_graph_dis_provider_equals_the_host_flow(flow_scene, mode):
@@ -208,9 +211,12 @@ def test_the_in_graph_dis_provider_equals_the_host_flow(flow_scene, mode):
 
 # --- the FFI structures against the installed jaxlib ----------------------------------------
 _HEADER = Path(jax.ffi.include_dir()) / "xla" / "ffi" / "api" / "c_api.h"
+# the extension head's name: XLA_FFI_Extension_Base up to API 0.3, XLA_FFI_InternalExtension after
+_EXT = next(n for n in ("XLA_FFI_InternalExtension", "XLA_FFI_Extension_Base")
+            if f"XLA_FFI_DEFINE_STRUCT_TRAITS({n}," in _HEADER.read_text())
 # header struct -> the size these bindings give it (up to its STRUCT_SIZE last field)
 _SIZES = {
-    "XLA_FFI_Extension_Base": C.sizeof(host_call._ExtBase),
+    _EXT: C.sizeof(host_call._ExtBase),
     "XLA_FFI_Api_Version": C.sizeof(host_call._ApiVersion),
     "XLA_FFI_Buffer": C.sizeof(host_call._Buffer),
     "XLA_FFI_Args": C.sizeof(host_call._Seq),
