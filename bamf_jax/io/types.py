@@ -210,6 +210,14 @@ class Sequence:
     def __len__(self) -> int:
         return int(self.frame_ts_ns.shape[0])
 
+    def head(self, n: int) -> Sequence:
+        """The first ``n`` frames (the same IMU stream, ground truth and loaders)."""
+        if not 1 <= n <= len(self):
+            raise ValueError(f"{self.name}: head({n}) of a sequence of {len(self)} frames")
+        return Sequence(name=self.name, calibration=self.calibration, frame_ts_ns=self.frame_ts_ns[:n], imu=self.imu,
+                        load_images=self._load_images, ground_truth=self.ground_truth, load_depth=self._load_depth,
+                        warnings=self.warnings, root=self.root)
+
     def __repr__(self) -> str:
         return (f"Sequence({self.name!r}, frames={len(self)}, cameras={self.calibration.num_cameras}, "
                 f"imu={len(self.imu)}, gt={'yes' if self.ground_truth is not None else 'no'}, "
