@@ -116,7 +116,8 @@ def _prediction(model: SlamModel, st: SlamState, fr: FrameIn) -> Prediction:
     return Prediction(pim=pim, usable=usable, rejected=rejected, delta=delta, T_w_b=T, v=v)
 
 
-def _non_keyframe(model, params, st, fr, feats_new, flow):
+def non_keyframe(model, params, st, fr, feats_new, flow):
+    """The record of a frame that is not a keyframe (after ``front``)."""
     pred = _prediction(model, st, fr)
     last = st.n - 1
     T_ref = (jaxlie.SE3(st.T_w_b[last]).inverse() @ jaxlie.SE3(pred.T_w_b)).wxyz_xyz
@@ -161,7 +162,8 @@ def _phases(model, params, st, first) -> tuple[SlamState, KeyframeReport]:
     return st, rep
 
 
-def _keyframe(model, params, st, fr, feats_new, flow):
+def keyframe(model, params, st, fr, feats_new, flow):
+    """A keyframe's work (after ``front``): retire, insert, track, local BA, cull, IMU init."""
     N = model.dims.N
     st, retired = jax.lax.cond(st.n == N, lambda s: stages.retire(model, s),
                                lambda s: (s, stages.empty_retired(model, s)), st)
@@ -185,21 +187,31 @@ def step(model: SlamModel, params, state: SlamState, frame: FrameIn) -> tuple[Sl
     """One frame (see the module doc). Pure; jit it, scan it, vmap it."""
 
     def real(st):
-        if model.vio:
-            st = stages.append_imu(model, st, frame)
-        feats_new = model.provider.encode(model, params, frame)
-        is_kf, flow = stages.motion_filter(model, params, st, feats_new, frame)
-        return jax.lax.cond(is_kf, _keyframe, _non_keyframe, model, params, st, frame, feats_new, flow)
+        st, feats_new, is_kf, flow = front(model, params, st, frame)
+        return jax.lax.cond(is_kf, keyframe, non_keyframe, model, params, st, frame, feats_new, flow)
 
-    def padding(st):  # built directly: an eval_shape of ``real`` would trace the whole step twice
-        z = jnp.zeros((), bool)
-        out = _out(frame, st, is_keyframe=z, ref_key=jnp.full((), -1, jnp.int32),
-                   T_ref_frame=jnp.asarray(IDENTITY, fdt()), imu_predicted=z, imu_delta=jnp.zeros((DELTA,), fdt()),
-                   imu_delta_valid=z, imu_rejected=z, mean_flow=0.0, retired=stages.empty_retired(model, st),
-                   report=KeyframeReport.none())
-        return st, out.replace(valid=z, index=jnp.full((), -1, jnp.int32))
+    return jax.lax.cond(frame.valid, real, lambda st: (st, padding_out(model, st, frame)), state)
 
-    return jax.lax.cond(frame.valid, real, padding, state)
+
+def front(model: SlamModel, params, st: SlamState, frame: FrameIn):
+    """The part of a frame every frame runs: ``(state, new features, is_keyframe, mean flow)``
+    after the IMU append, the encoder and the motion filter."""
+    if model.vio:
+        st = stages.append_imu(model, st, frame)
+    feats_new = model.provider.encode(model, params, frame)
+    is_kf, flow = stages.motion_filter(model, params, st, feats_new, frame)
+    return st, feats_new, is_kf, flow
+
+
+def padding_out(model: SlamModel, st: SlamState, frame: FrameIn) -> FrameOut:
+    """The output of a frame that does not run (padding, or held back): ``valid`` False.
+    Built directly: an ``eval_shape`` of the step would trace the whole step twice."""
+    z = jnp.zeros((), bool)
+    out = _out(frame, st, is_keyframe=z, ref_key=jnp.full((), -1, jnp.int32),
+               T_ref_frame=jnp.asarray(IDENTITY, fdt()), imu_predicted=z, imu_delta=jnp.zeros((DELTA,), fdt()),
+               imu_delta_valid=z, imu_rejected=z, mean_flow=0.0, retired=stages.empty_retired(model, st),
+               report=KeyframeReport.none())
+    return out.replace(valid=z, index=jnp.full((), -1, jnp.int32))
 
 
 def scan_frames(model: SlamModel, params, state: SlamState, frames: FrameIn,

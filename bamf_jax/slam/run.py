@@ -4,8 +4,10 @@
 ``run``). Each lane keeps its own frame cursor: the host reads ``chunk`` frames ahead, puts
 them on the device explicitly and runs the jitted ``scan_frames`` (one program per model,
 compiled on the first chunk; a short chunk is padded with invalid frames, so it reuses the
-program). ``run_batch`` maps the scan over a leading batch axis with ``jax.vmap``, sharded over
-local devices (a 1-D ``jax.sharding`` mesh).
+program). ``run_batch`` runs the lanes through the keyframe scheduler (``schedule.scan_batch``:
+the cheap part of each frame under ``jax.vmap``, the keyframe work in slots, so a batch costs
+what its sequences compute), the lane axis sharded over local devices (a 1-D
+``jax.sharding`` mesh).
 
 A *hook* (``Hook``; the loop-closing backend is one, attached by the command) sees every
 keyframe that leaves the window, in order, with the state right after the frame that retired
@@ -41,6 +43,7 @@ from bamf_jax.slam.model import SlamModel
 from bamf_jax.slam.pipeline import init_state, scan_frames
 from bamf_jax.slam.records import Records
 from bamf_jax.slam.report import LoopTiming, Progress, RunResult, summarize
+from bamf_jax.slam.schedule import default_slots, scan_batch
 from bamf_jax.slam.state import EV
 
 
@@ -69,12 +72,13 @@ HookFactory = Callable[[SlamModel, Prepared, dict, str], Hook]
 
 
 @functools.cache
-def chunk_program(batched: bool, halt: bool):
-    """The jitted chunk program (one per kind: built once, so jit's cache is reused)."""
-    fn = functools.partial(scan_frames, halt_on_retire=halt)
+def chunk_program(batched: bool, halt: bool, slots: int = 1, rounds: int = 1):
+    """The jitted chunk program (one per kind: built once, so jit's cache is reused): one
+    sequence's ``scan_frames``, or a batch's ``schedule.scan_batch`` with ``slots`` keyframe
+    slots and at most ``rounds`` rounds a tick."""
     if batched:
-        fn = jax.vmap(fn, in_axes=(None, None, 0, 0))
-    return jax.jit(fn)
+        return jax.jit(functools.partial(scan_batch, slots=slots, rounds=rounds, halt_on_retire=halt))
+    return jax.jit(functools.partial(scan_frames, halt_on_retire=halt))
 
 
 @dataclasses.dataclass
@@ -114,11 +118,13 @@ class _Lane:
         """Every frame that will run has run (the end, or a read failure with nothing pending)."""
         return self.timing.done >= self.timing.F or (self.read_error is not None and not self.pending)
 
-    def consume(self, valid: np.ndarray) -> int:
-        """Drop the frames the scan processed (a prefix: it halts after a retirement)."""
-        n = int(np.sum(valid))
-        if not np.all(valid[:n]):
-            raise AssertionError("the scan processed frames out of order")
+    def consume(self, valid: np.ndarray, index: np.ndarray) -> int:
+        """Drop the frames the scan processed: the first ones pending, in order (a single run
+        halts after a retirement; a lane of a batch may also wait for a keyframe slot)."""
+        ran = np.asarray(index)[np.asarray(valid, bool)]
+        n = len(ran)
+        if not np.array_equal(ran, [int(f["index"]) for f in self.pending[:n]]):
+            raise AssertionError(f"{self.seq.name}: the scan processed frames {ran.tolist()} out of order")
         del self.pending[:n]
         self.timing.done += n
         return n
@@ -128,11 +134,39 @@ def _at(tree, b: int | None):
     return tree if b is None else jax.tree.map(lambda x: x[b], tree)
 
 
-def _loop(lanes: list[_Lane], model: SlamModel, params, chunk: int, batched: bool, sharding, stop, progress: bool):
+@dataclasses.dataclass
+class SlotUse:
+    """The keyframe scheduler's work over a batched run (``schedule.TickStats`` summed)."""
+
+    slots: int
+    rounds: int  # at most, per tick
+    ticks: int = 0
+    rounds_run: int = 0
+    served: int = 0
+    waiting: np.ndarray | None = None  # (B,) ticks each lane waited for a slot
+
+    def add(self, stats) -> None:
+        st = jax.device_get(stats)
+        self.ticks += len(st.rounds)
+        self.rounds_run += int(np.sum(st.rounds))
+        self.served += int(np.sum(st.served))
+        w = np.sum(np.asarray(st.waiting), axis=0)
+        self.waiting = w if self.waiting is None else self.waiting + w
+
+    def stats(self) -> dict:
+        return {"keyframe_slots": self.slots, "keyframe_rounds": self.rounds, "ticks": self.ticks,
+                "rounds_run": self.rounds_run, "keyframes_served": self.served,
+                "slot_occupancy": self.served / max(self.rounds_run * self.slots, 1),
+                "waiting_ticks": [] if self.waiting is None else [int(x) for x in self.waiting]}
+
+
+def _loop(lanes: list[_Lane], model: SlamModel, params, chunk: int, sharding, stop, progress: bool,
+          use: SlotUse | None = None):
     """Run every lane to its end, a failure or ``stop``; returns the final state (batched
-    along the lanes when ``batched``)."""
+    along the lanes when ``use``, the scheduler's counters, is given)."""
     halt = any(l.hook is not None for l in lanes)
-    scan = chunk_program(batched, halt)
+    batched = use is not None
+    scan = chunk_program(batched, halt, *((use.slots, use.rounds) if batched else ()))
     bar = Progress(sum(l.timing.F for l in lanes), progress, every=1)
     t_start = time.perf_counter()
     state, pad = None, None
@@ -150,7 +184,11 @@ def _loop(lanes: list[_Lane], model: SlamModel, params, chunk: int, batched: boo
         frames = jax.device_put(frames, sharding) if sharding is not None else jax.device_put(frames)
         first = lanes[0].timing.calls == 0
         with bar.busy(COMPILING) if first else contextlib.nullcontext():
-            state, outs = scan(model, params, state, frames)
+            if batched:
+                state, outs, ticks = scan(model, params, state, frames)
+                use.add(ticks)
+            else:
+                state, outs = scan(model, params, state, frames)
             outs = jax.device_get(outs)
         host_call.raise_pending()  # a host stage (DIS) that failed inside the step
         dt = time.perf_counter() - t
@@ -159,7 +197,7 @@ def _loop(lanes: list[_Lane], model: SlamModel, params, chunk: int, batched: boo
                 continue
             tm, o = lane.timing, _at(outs, b if batched else None)
             start = tm.done
-            n = lane.consume(np.asarray(o.valid))
+            n = lane.consume(o.valid, o.index)
             tm.device_s += dt
             tm.calls += 1
             if tm.first_chunk_s is None:
@@ -231,22 +269,31 @@ def run(seq: Sequence, cfg: SlamConfig, flow: str = "classical", weights: str | 
     model, params, prep = build(seq, cfg, flow, weights, provider_kw) if model_params is None else model_params
     F = len(seq) if max_frames is None else min(len(seq), max_frames)
     lane = _lane(seq, model, prep, params, flow, F, chunk, hook)
-    state = _loop([lane], model, params, chunk, batched=False, sharding=None, stop=stop, progress=progress)
+    state = _loop([lane], model, params, chunk, sharding=None, stop=stop, progress=progress)
     return _finish(lane, state, model, prep, flow, progress)
 
 
 def run_batch(seqs: list[Sequence], cfg: SlamConfig, flow: str = "oracle", weights: str | None = None,
               progress: bool = True, provider_kw: dict | None = None, chunk: int = 16, devices: list | None = None,
-              stop: Callable[[], bool] | None = None, hook: HookFactory | None = None) -> list[RunResult]:
-    """Several sequences of one rig and image size at once (see the module doc): ``vmap`` over
-    the state and the frames, the batch axis sharded over ``devices`` (default: every local
-    device, when the batch divides evenly). ``hook``: one per sequence, as in ``run``. Returns
-    one ``RunResult`` per sequence, equal to what ``run`` gives for it alone. Under ``vmap``
-    every ``lax.cond`` of the step evaluates both branches (XLA select), so a batched frame
-    costs a keyframe's work."""
+              stop: Callable[[], bool] | None = None, hook: HookFactory | None = None,
+              keyframe_slots: int | None = None, keyframe_rounds: int | None = None) -> list[RunResult]:
+    """Several sequences of one rig and image size at once (see the module doc): the keyframe
+    scheduler (``schedule.scan_batch``: the cheap part of every frame under ``vmap``, the
+    keyframe work in ``keyframe_slots`` slots, at most ``keyframe_rounds`` rounds a tick;
+    defaults ``schedule.default_slots`` for the platform), the batch axis sharded over
+    ``devices`` (default: every local device, when the batch divides evenly). ``hook``: one
+    per sequence, as in ``run``. Returns one ``RunResult`` per sequence, equal to what
+    ``run`` gives for it alone."""
     if not seqs:
         raise ValueError("run_batch: no sequences")
     _check(None, chunk)
+    devices = list(jax.local_devices()) if devices is None else list(devices)
+    slots, rounds = default_slots(len(seqs), devices[0].platform)
+    slots = slots if keyframe_slots is None else keyframe_slots
+    rounds = rounds if keyframe_rounds is None else keyframe_rounds
+    if not 1 <= slots <= len(seqs) or rounds < 1:
+        raise ValueError(f"keyframe_slots={slots} must be in 1..{len(seqs)} (the batch) and "
+                         f"keyframe_rounds={rounds} >= 1")
     built = [build(s, cfg, flow, weights, provider_kw) for s in seqs]
     model, params, prep = built[0]
     for (m, _, _), s in zip(built[1:], seqs[1:]):
@@ -256,18 +303,23 @@ def run_batch(seqs: list[Sequence], cfg: SlamConfig, flow: str = "oracle", weigh
             raise ValueError(f"run_batch: sequence {s.name} has another rig, calibration or image size than "
                              f"{seqs[0].name}; a batch shares one model")
     lanes = [_lane(s, model, prep, params, flow, len(s), chunk, hook) for s in seqs]
-    devices = list(jax.local_devices()) if devices is None else list(devices)
     sharding = None
     if len(devices) > 1 and len(seqs) % len(devices) == 0:
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
         sharding = NamedSharding(Mesh(np.asarray(devices), ("batch",)), PartitionSpec("batch"))
-    state = _loop(lanes, model, params, chunk, batched=True, sharding=sharding, stop=stop, progress=progress)
+    use = SlotUse(slots, rounds)
+    state = _loop(lanes, model, params, chunk, sharding=sharding, stop=stop, progress=progress, use=use)
+    # where the final state lives: every leaf split along the lane axis over the mesh's devices
+    on = [len(x.sharding.device_set) for x in jax.tree.leaves(state)]
+    split = sharding is not None and all(x.sharding.is_equivalent_to(sharding, x.ndim) for x in jax.tree.leaves(state))
     results = []
     for b, lane in enumerate(lanes):
         r = _finish(lane, jax.tree.map(lambda x: x[b], state), model, prep, flow, progress)
         wall = lane.timing.wall
         r.stats["batch"] = {"size": len(seqs), "devices": len(devices) if sharding is not None else 1, "wall_s": wall,
-                            "frames_per_s_total": sum(l.timing.done for l in lanes) / max(wall, 1e-9)}
+                            "state_devices": min(on), "state_sharded": bool(split),
+                            "frames_per_s_total": sum(l.timing.done for l in lanes) / max(wall, 1e-9),
+                            **use.stats(), "lane_waiting_ticks": int(use.stats()["waiting_ticks"][b])}
         results.append(r)
     return results
