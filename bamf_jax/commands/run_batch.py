@@ -1,13 +1,22 @@
 """``bamf run-batch DATA... --out OUT``: several sequences of one rig at once (vmap, sharded).
 
 Every sequence is validated and opened before any work (the same checks as ``bamf run``);
-they must share the calibration and image size (one model). The batch runs as one program:
-``jax.vmap`` over the sequences, sharded over the local devices when the batch divides
-evenly. ``--mode slam|vo-slam`` attaches a loop-closing backend to each sequence (its own
-store and loops). ``OUT/<name>/`` gets each sequence's ``bamf run`` outputs, ``OUT/summary.tsv`` and
-``OUT/summary.json`` a row per sequence; the whole set is published by one rename. The first
-SIGINT/SIGTERM stops every sequence after the device call in flight and publishes the partial
-sets (``complete: false``); a second ends the process at once, nothing published.
+they must share the calibration and image size (one model). The batch runs as one program,
+the keyframe scheduler (``slam.schedule``: every frame's cheap part under ``jax.vmap``, the
+keyframe work in ``--keyframe-slots`` slots), sharded over the local devices when the batch
+divides evenly. ``--mode slam|vo-slam`` attaches a loop-closing backend to each sequence (its
+own store and loops). ``OUT/<name>/`` gets each sequence's ``bamf run`` outputs, ``OUT/summary.tsv``
+and ``OUT/summary.json`` a row per sequence; the whole set is published by one rename. The
+first SIGINT/SIGTERM stops every sequence after the device call in flight and publishes the
+partial sets (``complete: false``); a second ends the process at once, nothing published.
+
+Several processes (hosts): ``--coordinator HOST:PORT --num-processes N --process-id I`` start
+``jax.distributed`` (CPU collectives over gloo). Every process checks every input; process I
+runs the I-th contiguous slice of the sequences on its local devices and publishes them to
+``OUT.part-I`` (a sibling of OUT, on the shared file system); after a barrier over all
+processes, process 0 moves the parts into its own set, writes ``summary.tsv`` for all
+sequences in the order given, and publishes OUT by one rename. Under SLURM the three values
+come from the scheduler (README, "Many sequences on a cluster").
 """
 
 from __future__ import annotations
@@ -30,6 +39,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             a.help = "ASL/TUM-VI/EuRoC folders or ROS1 .bag files of one rig"
         if a.dest == "out":
             a.help = "output folder: OUT/<sequence>/ per sequence and OUT/summary.tsv (created as one set)"
+    parser.add_argument("--keyframe-slots", type=int, default=None,
+                        help="sequences whose keyframe work runs at once (default: 1 on a CPU, ceil(0.35 B) on an "
+                             "accelerator)")
+    parser.add_argument("--keyframe-rounds", type=int, default=None,
+                        help="keyframe rounds a tick before a sequence waits (default: B on a CPU, 1 on an accelerator)")
+    parser.add_argument("--coordinator", help="HOST:PORT of process 0, for a run over several processes (hosts)")
+    parser.add_argument("--num-processes", type=int, help="processes in the run (with --coordinator)")
+    parser.add_argument("--process-id", type=int, help="this process, 0..N-1 (with --coordinator)")
 
 
 def _names(paths: list[str]) -> list[str]:
@@ -54,6 +71,15 @@ def run(args: argparse.Namespace) -> int:
         return fail("--max-frames is not supported by run-batch (every sequence runs to its end)")
     names = _names(args.data)
     try:
+        procs = _processes(args, len(names))
+        b = len(procs.mine(len(names)))
+        if args.keyframe_slots is not None and not 1 <= args.keyframe_slots <= b:
+            raise ValueError(f"--keyframe-slots: keyframe_slots={args.keyframe_slots} must be in 1..{b} (the batch)")
+        if args.keyframe_rounds is not None and args.keyframe_rounds < 1:
+            raise ValueError(f"--keyframe-rounds: keyframe_rounds={args.keyframe_rounds} must be >= 1")
+    except ValueError as e:
+        return fail(str(e))
+    try:
         check_output_dir(args.out, overwrite=args.overwrite, protect=run_cmd.input_paths(args))  # every DATA, calib, weights
         loaded = []
         for d, name in zip(args.data, names):
@@ -71,8 +97,10 @@ def run(args: argparse.Namespace) -> int:
     from bamf_jax.slam import run_batch
 
     cfg = loaded[0][0]
-    seqs = [s for _, s in loaded]
-    print(f"{len(seqs)} sequences ({', '.join(s.name for s in seqs)}), processing at {cfg.image_size[0]}x"
+    mine = procs.mine(len(names))
+    names, seqs = [names[k] for k in mine], [loaded[k][1] for k in mine]
+    who = f"process {procs.rank} of {procs.count}: " if procs.count > 1 else ""
+    print(f"{who}{len(seqs)} sequences ({', '.join(s.name for s in seqs)}), processing at {cfg.image_size[0]}x"
           f"{cfg.image_size[1]}, mode {args.mode}, flow {args.flow}", file=sys.stderr)
     from bamf_jax.backend import attach
 
@@ -81,16 +109,72 @@ def run(args: argparse.Namespace) -> int:
     with StopFlag("bamf run-batch") as stop:  # the first signal: every sequence stops, partial sets kept
         try:  # --mode slam | vo-slam: each sequence gets its own backend, as in its single run
             results = run_batch(seqs, cfg, flow=args.flow, weights=args.weights, progress=not args.no_progress,
-                                hook=attach(run_cmd.backend_config(args.mode, not args.no_retrieval)), stop=stop)
+                                hook=attach(run_cmd.backend_config(args.mode, not args.no_retrieval)), stop=stop,
+                                keyframe_slots=args.keyframe_slots, keyframe_rounds=args.keyframe_rounds)
         except ValueError as e:
             return fail(str(e))
-        return _publish(args, names, seqs, results, stop, fail)
+        return _publish(args, names, seqs, results, stop, fail, procs)
 
 
-def _publish(args, names, seqs, results, stop, fail) -> int:
-    """Every sequence's set (whole or partial) and the summaries, published as one folder."""
+class _Processes:
+    """This process's place in a run over several (``jax.distributed``), or the only one."""
+
+    def __init__(self, rank: int = 0, count: int = 1):
+        self.rank, self.count = rank, count
+
+    def mine(self, n: int) -> list[int]:
+        """The sequences (indices) this process runs: the rank-th of ``count`` contiguous slices."""
+        q, r = divmod(n, self.count)
+        start = self.rank * q + min(self.rank, r)
+        return list(range(start, start + q + (self.rank < r)))
+
+    def part(self, out: Path, rank: int | None = None) -> Path:
+        """Where process ``rank`` (> 0) publishes its sequences: a sibling of OUT."""
+        return out.with_name(f"{out.name}.part-{self.rank if rank is None else rank}")
+
+    def barrier(self, what: str) -> None:
+        if self.count > 1:
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices(f"bamf run-batch: {what}")
+
+
+def _processes(args, n: int) -> _Processes:
+    """``--coordinator/--num-processes/--process-id`` checked, and ``jax.distributed`` started."""
+    given = [f for f, v in (("--num-processes", args.num_processes), ("--process-id", args.process_id)) if v is not None]
+    if args.coordinator is None:
+        if given:
+            raise ValueError(f"{' and '.join(given)} needs --coordinator HOST:PORT")
+        return _Processes()
+    host, _, port = args.coordinator.rpartition(":")
+    if not host or not port.isdigit():
+        raise ValueError(f"--coordinator {args.coordinator!r}: expected HOST:PORT")
+    if args.num_processes is None or args.process_id is None:
+        raise ValueError("--coordinator needs --num-processes N and --process-id I")
+    if args.num_processes < 1 or not 0 <= args.process_id < args.num_processes:
+        raise ValueError(f"--process-id {args.process_id} must be in 0..{args.num_processes - 1} "
+                         f"(--num-processes {args.num_processes})")
+    if args.num_processes > n:
+        raise ValueError(f"--num-processes {args.num_processes} for {n} sequences: every process needs one at least")
+    import jax
+
+    if args.num_processes > 1:
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(args.coordinator, num_processes=args.num_processes, process_id=args.process_id)
+    return _Processes(args.process_id, args.num_processes)
+
+
+def _publish(args, names, seqs, results, stop, fail, procs: _Processes) -> int:
+    """Every sequence's set (whole or partial) and the summaries, published as one folder (by
+    process 0 when there are several: the others publish parts that it gathers)."""
+    import json
+    import shutil
+
     from bamf_jax.commands import run as run_cmd
     from bamf_jax.commands._common import publish_outputs, write_run
+
+    out = Path(args.out)
+    batch = dict(results[0].stats["batch"], processes=procs.count)
 
     def write(tmp: Path) -> dict[str, Path]:
         from bamf_jax.io.outputs import write_json
@@ -104,21 +188,43 @@ def _publish(args, names, seqs, results, stop, fail) -> int:
                          "complete": s["complete"], "failure": s["failure"] or "", "keyframes": s["keyframes"],
                          "imu_initialized": s["imu_initialized"], "map_points": s["map_points"],
                          "relative_pose_factors": s["relative_pose_factors"]})
-        batch = results[0].stats["batch"]
+        parts = [batch]
+        if procs.rank == 0:  # the other processes' parts join this set, in the order given
+            for r in range(1, procs.count):
+                part = procs.part(out, r)
+                summary = json.loads((part / "summary.json").read_text())
+                for row in summary["sequences"]:
+                    shutil.move(str(part / row["sequence"]), str(tmp / row["sequence"]))
+                    rows.append(row)
+                parts.append(summary["batch"])
+        if procs.count == 1 or procs.rank > 0:
+            info = batch
+        else:
+            info = {**batch, "per_process": parts, "size": sum(p["size"] for p in parts)}
         header = "\t".join(rows[0])
         (tmp / "summary.tsv").write_text(header + "\n" + "\n".join("\t".join(str(v) for v in r.values()) for r in rows) + "\n")
-        write_json(tmp / "summary.json", {"batch": batch, "sequences": rows})
+        write_json(tmp / "summary.json", {"batch": info, "sequences": rows})
         paths["summary.tsv"], paths["summary.json"] = tmp / "summary.tsv", tmp / "summary.json"
         return paths
 
     try:
-        paths = publish_outputs(Path(args.out), args.overwrite, write)
+        if procs.rank > 0:
+            publish_outputs(procs.part(out), True, write)
+            procs.barrier("parts published")
+            print(f"bamf run-batch: process {procs.rank}: {len(names)} sequences handed to process 0 for {out}")
+            return stop.exit_code if stop.signum is not None else 0
+        procs.barrier("parts published")
+        paths = publish_outputs(out, args.overwrite, write)
+        for r in range(1, procs.count):
+            shutil.rmtree(procs.part(out, r), ignore_errors=True)
     except OSError as e:
         return fail(f"writing {args.out}: {e.strerror or e}; nothing was written", 1)
+    listed = [row.split("\t", 1)[0] for row in paths["summary.tsv"].read_text().splitlines()[1:]]
     b = results[0].stats["batch"]
-    print(f"batch of {b['size']} on {b['devices']} device(s): {b['wall_s']:.1f} s, {b['frames_per_s_total']:.2f} frames/s "
-          "over all sequences")
-    for name in names:
+    on = f" x {procs.count} processes" if procs.count > 1 else ""
+    print(f"batch of {b['size']} on {b['devices']} device(s){on}: {b['wall_s']:.1f} s, {b['frames_per_s_total']:.2f} "
+          f"frames/s over {'this process' if on else 'all'} sequences")
+    for name in listed:
         print(f"  {name:<20} {Path(args.out) / name}")
     print(f"  {'summary':<20} {paths['summary.tsv']}")
     failed = [(n, r.stats) for n, r in zip(names, results) if r.stats["failure"]]
