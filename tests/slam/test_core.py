@@ -109,6 +109,31 @@ def test_run_batch_equals_single_runs(syn):
     assert batch[0].stats["batch"]["size"] == 4
 
 
+def test_a_lane_that_waits_for_a_slot_keeps_its_result(syn, caplog, monkeypatch):
+    """Two slots (the vmapped slot path) for three sequences and one round a tick: at the first
+    frame all three need keyframe work, so one waits with its frame held, and waits again
+    later; every result still equals its single run, the scheduler reports the waits, and
+    nothing compiles after the first chunk."""
+    base = syn.to_sequence()
+    seqs = [base, _dropped(base, [10, 11]), base.head(40)]
+    cfg = tiny_cfg("vo")
+    marks = []
+    monkeypatch.setattr(report.Progress, "__call__", lambda self, done, keyframes: marks.append(len(caplog.records)))
+    with jax.log_compiles(True), caplog.at_level(logging.DEBUG):
+        batch = bamf_jax.slam.run_batch(seqs, cfg, flow="oracle", progress=True, keyframe_slots=2, keyframe_rounds=1)
+    later = [r.getMessage()[:100] for r in caplog.records[marks[0]:marks[-1]] if "ompil" in r.getMessage()]
+    assert len(marks) >= 4 and not later, later
+    monkeypatch.undo()
+    b = batch[0].stats["batch"]
+    assert b["keyframe_slots"] == 2 and b["keyframe_rounds"] == 1 and sum(b["waiting_ticks"]) >= 1, b
+    assert b["keyframes_served"] >= sum(len(r.keyframes.ts_ns) for r in batch), b  # culled ones were served too
+    for seq, res in zip(seqs, batch):
+        one = bamf_jax.slam.run(seq, cfg, flow="oracle", progress=False)
+        np.testing.assert_array_equal(res.trajectory.ts_ns, one.trajectory.ts_ns)
+        np.testing.assert_array_equal(res.keyframes.ts_ns, one.keyframes.ts_ns)
+        np.testing.assert_allclose(res.keyframes.wxyz_xyz, one.keyframes.wxyz_xyz, atol=1e-4)
+
+
 SHARDED = textwrap.dedent("""
     import json, sys
     import jax, numpy as np
@@ -118,24 +143,30 @@ SHARDED = textwrap.dedent("""
     sys.path.insert(0, sys.argv[2])
     from tests.slam.test_pipeline import SIZE, tiny_cfg
     s = synthesize(SimConfig.demo(duration_s=1.5, size=SIZE)); s.render_all()
-    seqs = [s.to_sequence(), s.to_sequence()]
+    base = s.to_sequence()
+    seqs = [base, base.head(25), base.head(20), base.head(28)]
     cfg = tiny_cfg("vo")
     one = run_batch(seqs, cfg, flow="oracle", progress=False, devices=jax.local_devices()[:1])
-    two = run_batch(seqs, cfg, flow="oracle", progress=False)
-    print(json.dumps({"devices": len(jax.local_devices()), "sharded": two[0].stats["batch"]["devices"],
-                      "diff": float(max(np.abs(a.keyframes.wxyz_xyz - b.keyframes.wxyz_xyz).max() for a, b in zip(one, two))),
-                      "same_ts": all(np.array_equal(a.trajectory.ts_ns, b.trajectory.ts_ns) for a, b in zip(one, two))}))
+    four = run_batch(seqs, cfg, flow="oracle", progress=False)
+    b = four[0].stats["batch"]
+    print(json.dumps({"devices": len(jax.local_devices()), "sharded": b["devices"], "on": b["state_devices"],
+                      "split": b["state_sharded"], "one_split": one[0].stats["batch"]["state_sharded"],
+                      "diff": float(max(np.abs(a.keyframes.wxyz_xyz - b.keyframes.wxyz_xyz).max() for a, b in zip(one, four))),
+                      "same_ts": all(np.array_equal(a.keyframes.ts_ns, b.keyframes.ts_ns) for a, b in zip(one, four))}))
 """)
 
 
-def test_run_batch_shards_over_two_host_devices(tmp_path):
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+def test_run_batch_shards_over_four_host_devices(tmp_path):
+    """Four emulated CPU devices: the state's lane axis is split over them (asserted on every
+    leaf of the final state) and the results equal one device's."""
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
     cache = str(jax.config.jax_compilation_cache_dir or tmp_path)
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     out = subprocess.run([sys.executable, "-c", SHARDED, cache, root], env=env, capture_output=True, text=True, timeout=1500)
     assert out.returncode == 0, out.stderr[-3000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
-    assert r["devices"] == 2 and r["sharded"] == 2 and r["same_ts"] and r["diff"] < 1e-4, r
+    assert r["devices"] == 4 and r["sharded"] == 4 and r["on"] == 4 and r["split"] and not r["one_split"], r
+    assert r["same_ts"] and r["diff"] < 1e-4, r
 
 
 GRAD = textwrap.dedent("""
