@@ -62,7 +62,9 @@ def test_lens_masks_equal_the_eager_unprojection(tumvi_rig):
         ref_bearings, ref_valid = _eager_unprojection(rig)
         np.testing.assert_array_equal(rig.lens_masks(), ref_valid)
         np.testing.assert_array_equal(valid, ref_valid)
-        np.testing.assert_allclose(bearings, ref_bearings, rtol=0, atol=1e-6)
+        # float32 rounding of the iterative unprojection, jitted against eager: within 1e-6 (the
+        # earlier bound) on jaxlib 0.10.2, 3.8e-6 (22 of 98304 components, near the lens edge) on 0.12.1
+        np.testing.assert_allclose(bearings, ref_bearings, rtol=0, atol=1e-5)
     assert tumvi_rig.lens_masks().all()
 
 
