@@ -3,7 +3,6 @@ every damaged file is named with what is wrong; bag image messages are checked f
 
 from __future__ import annotations
 
-import time
 
 import cv2
 import numpy as np
@@ -79,19 +78,32 @@ def test_damaged_files_are_named_with_what_is_wrong(tmp_path, rng):
         check_image_file(tmp_path / "nope.png", (40, 24))
 
 
-def test_checking_headers_costs_a_fraction_of_decoding(tmp_path, rng):
-    """300 PNGs of 256x256: the header check is at least 10x faster than decoding them (measured
-    on the 2-core machine at 512x512: 2000 images 40-95 ms against 10 s)."""
+def test_checking_headers_reads_a_few_bytes_and_decodes_nothing(tmp_path, rng, monkeypatch):
+    """300 PNGs of 256x256: the check decodes none of them (OpenCV's decoders are disabled) and
+    reads a bounded number of bytes of each (the header and the tail), a small share of the
+    files; what used to be a timed test (``benchmarks``, not tests, measure speed)."""
+    from bamf_jax.io import images
+
     img = rng.integers(0, 255, (256, 256), dtype=np.uint8)
     paths = [_write(tmp_path / f"{k}.png", img) for k in range(300)]
-    t = time.perf_counter()
+    read = []
+    real = images._Bytes.read
+
+    def counted(self, offset, n):
+        b = real(self, offset, n)
+        read.append(len(b))
+        return b
+
+    def no_decoding(*a, **k):
+        raise AssertionError("the header check decoded an image")
+
+    monkeypatch.setattr(images._Bytes, "read", counted)
+    monkeypatch.setattr(cv2, "imread", no_decoding)
+    monkeypatch.setattr(cv2, "imdecode", no_decoding)
     assert check_image_files(paths, (256, 256)) == 300
-    t_head = time.perf_counter() - t
-    t = time.perf_counter()
-    for p in paths:
-        cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-    t_decode = time.perf_counter() - t
-    assert t_head * 10 < t_decode, (t_head, t_decode)
+    total = sum(p.stat().st_size for p in paths)
+    assert max(read) <= images._TAIL and sum(read) <= 300 * 128, (max(read), sum(read))  # ~100 bytes a file
+    assert sum(read) < 0.05 * total, (sum(read), total)
 
 
 # ---------------------------------------------------------------------------------------------
