@@ -132,7 +132,7 @@ def scan_batch(model: SlamModel, params, state: SlamState, frames: FrameIn, *, s
 
         # The loop sits in a cond on "any lane needs a slot" (a scalar of the whole batch): XLA
         # hoists the keyframe work's loop-invariant part out of a while loop, which would run it
-        # on every tick, zero rounds or not (measured: 50 ms a tick at 128², 30x the cheap part).
+        # on every tick, zero rounds or not (an order of magnitude above the cheap part at 128²).
         rounds0 = (st_o, out_o, jnp.zeros((B,), bool), jnp.zeros((), jnp.int32))
         st_o, out_o, served, r = jax.lax.cond(jnp.any(need), lambda c: jax.lax.while_loop(more, round_, c),
                                               lambda c: c, rounds0)
