@@ -33,7 +33,7 @@
 # through them in about 3 waves (~4 min). Each job's run is capped (measure_s: 45 s; training 90 s)
 # and estimated at 5-20 s for a step case (8 s of frames: 160 at 20 Hz, chunks of 16, so 9
 # chunks after the compiling one for the keyframe / non-keyframe fit), 2-30 s per run_batch B
-# (1.2 s of frames: 24, chunks of 8; a batched frame costs a keyframe's work on every lane), ~40 s
+# (1.2 s of frames: 24, chunks of 8; the keyframe scheduler runs a keyframe's work only for the lanes that need it), ~40 s
 # for the training step (6 clips rendered, 1 warm-up + 5 timed steps); about 4 min one after
 # the other, overlapping the compile waves. With ~30 s of start-up: about 6-7 min of the 8. The
 # jobs start in CASES order, so when the estimate is wrong the last run_batch cases are the
