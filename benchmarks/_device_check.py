@@ -24,8 +24,10 @@ core; the time plan is in device_check.sh). So jobs run as parallel processes, u
 ahead of time (``jit(...).lower(...).compile()`` on abstract shapes, no device memory), then
 takes the device lock (one job measures at a time, the others keep compiling) and runs; the
 run finds the compiled program in jit's caches (``first_chunk_s``: well under a second when it
-did). A run holds the device at most ``measure_s`` (then it stops after the current chunk:
-``complete`` false). A job starts only while the time left (``--deadline-s``) covers its
+did). Under the lock a job first runs two chunks (dry run: one) of its run as a warm-up (``warmup_s``: the
+run loop's host side compiles its small eager ops on first use), then the measured run, which
+holds the device at most ``measure_s`` (then it stops after the current chunk: ``complete``
+false). A job starts only while the time left (``--deadline-s``) covers its
 ``min_s``; at the deadline every process still running is killed. A job that did not start,
 ran out of time or failed still gets its row (``status`` skipped / timeout / error, figures
 null, ``error`` says why).
@@ -36,8 +38,8 @@ Rows: one JSON line per job in ``OUT/device_check.jsonl``, each with every field
 process's (one program each). Each process's stderr: ``OUT/logs/JOB.stderr``.
 
 ``--dry-run``: the same cases at the smallest sizes the RFT network takes (128x128; Hilti
-160x128), small capacities (``DRY_SLAM``: window 3, 16 edges), 1.2 s sequences in chunks of 4
-(run_batch: 0.25 s, 6 frames, in chunks of 2; the 256x256 cases at 128x128 too, so they reuse
+160x128), small capacities (``DRY_SLAM``: window 3, 16 edges), 0.8 s sequences (17 frames) in
+chunks of 4 (run_batch: 4 frames in chunks of 2; the 256x256 cases at 128x128 too, so they reuse
 the 128x128 programs: ``program_of``), B = 1, 2, two training steps at 128x128 with 3-frame
 clips and one iteration; runs hold the device at most 20 s; on any platform; with one job at a
 time (its default) every job runs in one process.
@@ -79,11 +81,11 @@ FIELDS = {
     "step": COMMON + (
         "rig", "size", "flow", "mode", "duration_s", "frames", "chunk", "keyframes",
         "fps", "fps_incl_first_chunk", "keyframe_ms", "non_keyframe_ms", "keyframe_split",
-        "compile_s", "first_chunk_s", "host_io_s", "complete",
+        "compile_s", "warmup_s", "first_chunk_s", "host_io_s", "complete",
     ),
     "batch": COMMON + (
         "rig", "size", "flow", "mode", "duration_s", "frames", "chunk", "batch",
-        "seq_frames_per_s", "seq_frames_per_s_incl_first_chunk", "compile_s", "first_chunk_s", "host_io_s",
+        "seq_frames_per_s", "seq_frames_per_s_incl_first_chunk", "compile_s", "warmup_s", "first_chunk_s", "host_io_s",
         "complete",
     ),
     "train": COMMON + (
@@ -103,9 +105,9 @@ DRY_SLAM = {"window": 3, "fixed_priors": 1, "edge_capacity": 16, "imu_init_keyfr
 class Case:
     """One case. ``min_s``: the time a job of it needs on the device (setup, compilation, run;
     an estimate, see device_check.sh); a job starts only while the time left covers it.
-    ``measure_s``: the most a job may hold the device: the run stops after the chunk that
-    passes it (``stop``: a partial run, ``complete`` false, its figures over the frames done),
-    and the process is killed ``KILL_GRACE_S`` later. ``budget_s``: the most a job's process
+    ``measure_s``: the most a measured run may take: it stops after the chunk that passes it
+    (``stop``: a partial run, ``complete`` false, its figures over the frames done); a process
+    that holds the device ``KILL_GRACE_S`` longer (the warm-up included) is killed. ``budget_s``: the most a job's process
     may run (waiting for the device included). ``dry_*``: the same in the dry run."""
 
     name: str
@@ -150,7 +152,8 @@ class Job:
         return self.case.min_s
 
 
-KILL_GRACE_S = {False: 120.0, True: 600.0}  # full run, dry run (a chunk of the slowest job fits)
+# full run, dry run: the warm-up's two chunks and the measured run's last one fit
+KILL_GRACE_S = {False: 180.0, True: 600.0}
 
 
 def _step(rig, flow, size, duration_s, chunk=16, slam=None):
@@ -166,24 +169,24 @@ def _batch(flow, size, batches, duration_s, chunk=8, slam=None):
 _TRAIN_DRY = {"size": (128, 128), "clip_frames": 3, "iters": 1, "edges": None, "batch": 1, "reps": 1}
 CASES = (
     Case("step_rft_tumvi", "step", _step("tumvi", "rft", (440, 440), 8.0),
-         _step("tumvi", "rft", (128, 128), 1.2, 4, DRY_SLAM), min_s=120),
+         _step("tumvi", "rft", (128, 128), 0.8, 4, DRY_SLAM), min_s=120),
     Case("step_rft_hilti", "step", _step("hilti2022_4cam", "rft", (512, 384), 8.0),
-         _step("hilti2022_4cam", "rft", (160, 128), 1.2, 4, DRY_SLAM), min_s=140),
+         _step("hilti2022_4cam", "rft", (160, 128), 0.8, 4, DRY_SLAM), min_s=140),
     Case("step_dis_tumvi", "step", _step("tumvi", "classical", (440, 440), 8.0),
-         _step("tumvi", "classical", (128, 128), 1.2, 4, DRY_SLAM), min_s=100),
+         _step("tumvi", "classical", (128, 128), 0.8, 4, DRY_SLAM), min_s=100),
     Case("step_dis_hilti", "step", _step("hilti2022_4cam", "classical", (512, 384), 8.0),
-         _step("hilti2022_4cam", "classical", (160, 128), 1.2, 4, DRY_SLAM), min_s=120),
+         _step("hilti2022_4cam", "classical", (160, 128), 0.8, 4, DRY_SLAM), min_s=120),
     Case("train_512x384_7f", "train",
          {"size": (512, 384), "clip_frames": 7, "iters": 15, "edges": 24, "batch": 1, "reps": 5}, _TRAIN_DRY,
          min_s=180, measure_s=90),
     Case("batch_oracle_128", "batch", _batch("oracle", (128, 128), (1, 8, 32, 64), 1.2),
-         _batch("oracle", (128, 128), (1, 2), 0.25, 2, DRY_SLAM), min_s=90),
+         _batch("oracle", (128, 128), (1, 2), 0.15, 2, DRY_SLAM), min_s=90),
     Case("batch_rft_256", "batch", _batch("rft", (256, 256), (1, 8, 32, 64), 1.2),
-         _batch("rft", (128, 128), (1, 2), 0.25, 2, DRY_SLAM), min_s=100),
+         _batch("rft", (128, 128), (1, 2), 0.15, 2, DRY_SLAM), min_s=100),
     Case("batch_rft_128", "batch", _batch("rft", (128, 128), (1, 8, 32, 64), 1.2),
-         _batch("rft", (128, 128), (1, 2), 0.25, 2, DRY_SLAM), min_s=90),
+         _batch("rft", (128, 128), (1, 2), 0.15, 2, DRY_SLAM), min_s=90),
     Case("batch_oracle_256", "batch", _batch("oracle", (256, 256), (1, 8, 32, 64), 1.2),
-         _batch("oracle", (128, 128), (1, 2), 0.25, 2, DRY_SLAM), min_s=90),
+         _batch("oracle", (128, 128), (1, 2), 0.15, 2, DRY_SLAM), min_s=90),
 )
 
 
@@ -318,6 +321,13 @@ def _weights(tmp: str) -> str:
     return str(save_params(params, Path(tmp) / "rft_random.msgpack"))
 
 
+def _abstract(tree, lead: tuple[int, ...] = ()):
+    """Shapes and dtypes (as ``jax.device_put`` would make them) of a pytree of arrays."""
+    import jax
+
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(lead + x.shape, jax.dtypes.canonicalize_dtype(x.dtype)), tree)
+
+
 _COMPILED: dict[str, tuple[str, float]] = {}  # program -> (the job that compiled it here, seconds)
 
 
@@ -373,7 +383,9 @@ def _precompile_train(p: dict) -> float:
     cfg = TrainConfig(size=tuple(p["size"]), n_frames=p["clip_frames"], iters=p["iters"], batch=p["batch"], steps=1000,
                       edge_capacity=p["edges"])
     opt = make_optimizer(cfg)
-    params = rft.init_params(jax.random.key(0))
+    # zeros of the params' shapes: the same program as for init_params' values, without running
+    # the network to initialise (a minute on the development CPU)
+    params = jax.tree.map(lambda x: jax.numpy.zeros(x.shape, x.dtype), rft.param_shapes())
     state = init_opt_state(opt, params)
     batch = jax.tree.map(jax.numpy.asarray, stack([sample_clip(cfg, 0)] * cfg.batch))
     make_train_step(cfg, training_rig(cfg), opt).lower(params, state, batch, np.float32(cfg.lr)).compile()
@@ -384,20 +396,29 @@ class _Device:
     """The device lock (one job measures at a time; the others compile meanwhile) and the
     marker that tells the parent a job has compiled."""
 
-    def __init__(self, state_dir: str | None, dry: bool):
-        self.dir, self.dry, self.wait_s = state_dir, dry, 0.0
+    def __init__(self, state_dir: str | None, dry: bool, parallel: bool):
+        self.dir, self.dry, self.parallel, self.wait_s = state_dir, dry, parallel, 0.0
 
     def compiled(self, job: Job) -> None:
         if self.dir is not None:
             Path(self.dir, f"{job.name}.compiled").touch()
 
-    def stop_after(self, job: Job):
-        """Mark ``job`` as measuring (the parent kills it ``KILL_GRACE_S`` after its
-        ``measure_s``); the ``stop`` callback for the run loop."""
+    def measuring(self, job: Job) -> None:
+        """Mark ``job`` as holding the device (the parent kills it ``KILL_GRACE_S`` after its
+        ``measure_s``)."""
         if self.dir is not None:
             Path(self.dir, f"{job.name}.measuring").touch()
-        t_end = time.perf_counter() + job.case.measure(self.dry)
-        return lambda: time.perf_counter() > t_end
+
+    def stop_after(self, job: Job):
+        """The ``stop`` callback for the run loop: true after ``measure_s`` (from now), but not
+        before one chunk after the first ran."""
+        t_end, polls = time.perf_counter() + job.case.measure(self.dry), [0]
+
+        def stop() -> bool:  # polled after each chunk
+            polls[0] += 1
+            return polls[0] >= 2 and time.perf_counter() > t_end
+
+        return stop
 
     @contextlib.contextmanager
     def held(self):
@@ -416,6 +437,26 @@ class _Device:
                 fcntl.flock(f, fcntl.LOCK_UN)
 
 
+WARMUP_CHUNKS = {False: 2, True: 1}  # full run, dry run
+
+
+def _warmup(run, dry: bool) -> float:
+    """``run(stop=...)`` for its first ``WARMUP_CHUNKS`` chunks, seconds. The run loop's host
+    side (records, checks, the trajectory filler) runs small eager JAX ops, each compiled on
+    first use (about 160 in a run_batch of B = 1 on the CPU): this compiles them, so that the
+    measured run that follows is the steady state (on the CPU the first run of a job came out
+    at a third of the second's throughput without it). Same sequence, same B: the same shapes."""
+    polls = [0]
+
+    def stop() -> bool:
+        polls[0] += 1
+        return polls[0] >= WARMUP_CHUNKS[dry]
+
+    t = time.perf_counter()
+    run(stop=stop)
+    return time.perf_counter() - t
+
+
 def _job_step(job: Job, p: dict, tmp: str, dev: _Device) -> dict:
     from bamf_jax import slam
 
@@ -425,6 +466,9 @@ def _job_step(job: Job, p: dict, tmp: str, dev: _Device) -> dict:
     compiled = _compile_once(job, p, lambda: _precompile(seq, built, p["flow"], p["chunk"], None))
     dev.compiled(job)
     with dev.held():
+        dev.measuring(job)
+        warmup_s = _warmup(lambda stop: slam.run(seq, cfg, flow=p["flow"], progress=False, chunk=p["chunk"],
+                                                 model_params=built, stop=stop), dev.dry)
         stop = dev.stop_after(job)
         res = slam.run(seq, cfg, flow=p["flow"], progress=False, chunk=p["chunk"], model_params=built, stop=stop)
         mem = _memory()
@@ -435,8 +479,8 @@ def _job_step(job: Job, p: dict, tmp: str, dev: _Device) -> dict:
             "fps": st["fps_after_first_chunk"], "fps_incl_first_chunk": st["fps"],
             "keyframe_ms": None if split is None else split["keyframe"],
             "non_keyframe_ms": None if split is None else split["non_keyframe"], "keyframe_split": split,
-            "first_chunk_s": st["timing_s"]["first_chunk_incl_compile"], "host_io_s": st["timing_s"]["io"],
-            "complete": st["complete"], **compiled, **mem}
+            "warmup_s": warmup_s, "first_chunk_s": st["timing_s"]["first_chunk_incl_compile"],
+            "host_io_s": st["timing_s"]["io"], "complete": st["complete"], **compiled, **mem}
 
 
 def _job_batch(job: Job, p: dict, tmp: str, dev: _Device) -> dict:
@@ -449,17 +493,20 @@ def _job_batch(job: Job, p: dict, tmp: str, dev: _Device) -> dict:
     compiled = _compile_once(job, p, lambda: _precompile(seq, slam.build(seq, cfg, p["flow"], weights), p["flow"],
                                                          p["chunk"], B))
     dev.compiled(job)
+    def run(stop):
+        return slam.run_batch([seq] * B, cfg, flow=p["flow"], weights=weights, progress=False, chunk=p["chunk"], stop=stop)
+
     with dev.held():
-        stop = dev.stop_after(job)
-        results = slam.run_batch([seq] * B, cfg, flow=p["flow"], weights=weights, progress=False, chunk=p["chunk"],
-                                 stop=stop)
+        dev.measuring(job)
+        warmup_s = _warmup(run, dev.dry)
+        results = run(dev.stop_after(job))
         mem = _memory()
     st = [r.stats for r in results]
     steady = [s["fps_after_first_chunk"] for s in st]
     return {"rig": p["rig"], "size": list(p["size"]), "flow": p["flow"], "mode": p["mode"], "duration_s": p["duration_s"],
             "frames": len(seq), "chunk": p["chunk"], "batch": B,
             "seq_frames_per_s": None if None in steady else float(sum(steady)),
-            "seq_frames_per_s_incl_first_chunk": st[0]["batch"]["frames_per_s_total"],
+            "seq_frames_per_s_incl_first_chunk": st[0]["batch"]["frames_per_s_total"], "warmup_s": warmup_s,
             "first_chunk_s": st[0]["timing_s"]["first_chunk_incl_compile"],
             "host_io_s": float(sum(s["timing_s"]["io"] for s in st)), "complete": all(s["complete"] for s in st),
             **compiled, **mem}
@@ -469,16 +516,19 @@ def _job_train(job: Job, p: dict, tmp: str, dev: _Device) -> dict:
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from bench_train import _child
 
-    precompile_s = _precompile_train(p)
+    # compiled ahead (while another job measures) only when jobs run in parallel: bench_train
+    # traces it again (and loads it from the persistent cache), which one job at a time need not
+    precompile_s = _precompile_train(p) if dev.parallel else None
     dev.compiled(job)
     W, H = p["size"]
     with dev.held():  # bench_train's own compile loads the program from the persistent cache
-        dev.stop_after(job)  # (no stop callback here: ``reps`` steps)
+        dev.measuring(job)  # (no stop callback here: ``reps`` steps)
         r = _child(f"{W}x{H}", p["clip_frames"], p["iters"], p["batch"], p["reps"], p["edges"])
         mem = _memory()
     return {"size": [W, H], "clip_frames": p["clip_frames"], "iters": p["iters"], "edges": r["edges"], "batch": p["batch"],
             "reps": p["reps"], "steps_per_s": r["steps_per_s"], "best_steps_per_s": r["best_steps_per_s"],
-            "step_s": r["step_s"], "compile_s": precompile_s, "compile_s_cached": r["compile_s"],
+            "step_s": r["step_s"], "compile_s": r["compile_s"] if precompile_s is None else precompile_s,
+            "compile_s_cached": None if precompile_s is None else r["compile_s"],
             "xla_buffers_mb": r["xla_buffers_mb"], "clip_render_s": r["clip_render_s"], "loss": r["loss"], **mem}
 
 
@@ -490,7 +540,7 @@ def child(jobs: list[Job], dry: bool, log: Path, common: dict, state_dir: str | 
     cache = enable_compilation_cache()
     entries = sum(1 for _ in cache.iterdir())
     devf = _device_fields()
-    dev = _Device(state_dir, dry)
+    dev = _Device(state_dir, dry, parallel=common.get("jobs", 1) > 1)
     rc = 0
     run = {"step": _job_step, "batch": _job_batch, "train": _job_train}
     with tempfile.TemporaryDirectory() as tmp:
@@ -644,7 +694,7 @@ def orchestrate(out: Path, dry: bool, deadline_s: float, jobs: int, only: list[s
                 print(f"[{','.join(j.name for j in group)}] skipped: {msg}", flush=True)
                 continue
             names = ",".join(j.name for j in group)
-            stderr = out / "logs" / f"{'dry_run' if dry else group[0].name}.stderr"
+            stderr = out / "logs" / f"{group[0].name if len(group) == 1 else 'all_jobs'}.stderr"
             budget = sum(j.case.dry_budget_s if dry else j.case.budget_s for j in group)
             err_file = open(stderr, "w")
             cmd = [sys.executable, str(Path(__file__).resolve()), "--child", names, "--out", str(out)] + (

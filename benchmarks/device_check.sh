@@ -30,12 +30,13 @@
 # iterations). On the 2-core development VM one chunk program takes 95-185 s to trace, lower and
 # compile at the dry run's sizes (about 20 s of it tracing); assumed on the device's host (faster
 # cores, XLA's parallel GPU code generation) 60-90 s each, so 8 jobs compiling at once get
-# through them in about 3 waves (~4 min). Each job's run is capped (measure_s: 45 s; training 90 s)
-# and estimated at 5-20 s for a step case (8 s of frames: 160 at 20 Hz, chunks of 16, so 9
-# chunks after the compiling one for the keyframe / non-keyframe fit), 2-30 s per run_batch B
-# (1.2 s of frames: 24, chunks of 8; the keyframe scheduler runs a keyframe's work only for the lanes that need it), ~40 s
-# for the training step (6 clips rendered, 1 warm-up + 5 timed steps); about 4 min one after
-# the other, overlapping the compile waves. With ~30 s of start-up: about 6-7 min of the 8. The
+# through them in about 3 waves (~4 min). Each job's measured run is capped (measure_s: 45 s;
+# training 90 s) and follows a warm-up of two chunks; estimated at 5-20 s for a step case (8 s of
+# frames: 160 at 20 Hz, chunks of 16, so 9 chunks after the first for the keyframe /
+# non-keyframe fit), 3-45 s per run_batch B (1.2 s of frames: 24, chunks of 8; the keyframe
+# scheduler runs a keyframe's work only for the lanes that need it), ~40 s for the training
+# step (6 clips rendered, the network initialised, 1 warm-up + 5 timed steps); about 4 min one
+# after the other, overlapping the compile waves. With ~30 s of start-up: about 6-7 min of the 8. The
 # jobs start in CASES order, so when the estimate is wrong the last run_batch cases are the
 # ones skipped (a job starts only while its min_s fits in what is left; at the deadline every
 # job still running is killed and recorded as a timeout).
