@@ -107,8 +107,9 @@ class Case:
     an estimate, see device_check.sh); a job starts only while the time left covers it.
     ``measure_s``: the most a measured run may take: it stops after the chunk that passes it
     (``stop``: a partial run, ``complete`` false, its figures over the frames done); a process
-    that holds the device ``KILL_GRACE_S`` longer (the warm-up included) is killed. ``budget_s``: the most a job's process
-    may run (waiting for the device included). ``dry_*``: the same in the dry run."""
+    that holds the device ``KILL_GRACE_S`` longer (the warm-up included) is killed.
+    ``budget_s``: the most a job's process may run (waiting for the device included).
+    ``dry_*``: the same in the dry run."""
 
     name: str
     kind: str
@@ -493,6 +494,7 @@ def _job_batch(job: Job, p: dict, tmp: str, dev: _Device) -> dict:
     compiled = _compile_once(job, p, lambda: _precompile(seq, slam.build(seq, cfg, p["flow"], weights), p["flow"],
                                                          p["chunk"], B))
     dev.compiled(job)
+
     def run(stop):
         return slam.run_batch([seq] * B, cfg, flow=p["flow"], weights=weights, progress=False, chunk=p["chunk"], stop=stop)
 

@@ -52,7 +52,13 @@
 #     msgpack==1.2.4 pyyaml==6.0.5 typing-extensions==4.16.0
 #
 # (the versions this project's venv runs; the last five normally come with Flax and are only
-# installed where they do not import). The figures go to benchmarks/RESULTS.md with the card's name.
+# installed where they do not import). Checked 2026-12-20: all 13 download, 63.0 MiB together,
+# 60.8 MiB of it opencv (skip it where cv2 already imports). The figures go to
+# benchmarks/RESULTS.md with the card's name.
+#
+# The dry run on the 2-core development VM (CI runs it after the tests): 4.0 min with a warm
+# compilation cache (load ~3 from other jobs); 46 min with an empty one (load 4-11: nine
+# programs to compile, 95-430 s each).
 set -euo pipefail
 # (all in one function: bash has read the whole script before it runs a line of it)
 main() {
