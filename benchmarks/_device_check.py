@@ -11,7 +11,8 @@ Cases (``CASES``, in priority order):
   least-squares fit over the chunks' wall times, ``slam.report.split_frame_times``; the fit's
   residual is in ``keyframe_split``); ``compile_s`` (tracing, lowering and XLA compilation of
   the chunk program); peak device memory.
-* ``batch_*``: ``bamf_jax.slam.run_batch`` over B copies of one sequence (vmap), B = 1, 8, 32,
+* ``batch_*``: ``bamf_jax.slam.run_batch`` over B copies of one sequence (the keyframe
+  scheduler: the cheap part of each frame under vmap, the keyframe work in slots), B = 1, 8, 32,
   64, oracle and RFT flow, 128x128 and 256x256, 1.2 s of frames (24) in chunks of 8:
   ``seq_frames_per_s``, sequence-frames per second after the first chunk, summed over the
   lanes. One job (process, row) per B.
@@ -86,7 +87,7 @@ FIELDS = {
     "batch": COMMON + (
         "rig", "size", "flow", "mode", "duration_s", "frames", "chunk", "batch",
         "seq_frames_per_s", "seq_frames_per_s_incl_first_chunk", "compile_s", "warmup_s", "first_chunk_s", "host_io_s",
-        "complete",
+        "complete", "keyframe_slots", "keyframe_rounds", "slot_occupancy",
     ),
     "train": COMMON + (
         "size", "clip_frames", "iters", "edges", "batch", "reps",
@@ -354,6 +355,7 @@ def _precompile(seq, built, flow: str, chunk: int, batch: int | None) -> float:
     from bamf_jax.slam.inputs import FrameSource, stack_frames
     from bamf_jax.slam.pipeline import init_state
     from bamf_jax.slam.run import chunk_program
+    from bamf_jax.slam.schedule import default_slots
 
     t = time.perf_counter()
     model, params, prep = built
@@ -365,7 +367,10 @@ def _precompile(seq, built, flow: str, chunk: int, batch: int | None) -> float:
     else:  # as the run loop stacks the lanes' states
         state = jax.eval_shape(lambda: jax.tree.map(lambda *x: jnp.stack(x), *[init_state(model, params, first)] * batch))
     frames = _abstract(per_lane, () if batch is None else (batch,))
-    chunk_program(batch is not None, False).lower(model, params, state, frames).compile()
+    # run_batch's program: the keyframe scheduler with the platform's default slots and rounds
+    program = chunk_program(False, False) if batch is None else chunk_program(
+        True, False, *default_slots(batch, jax.local_devices()[0].platform))
+    program.lower(model, params, state, frames).compile()
     return time.perf_counter() - t
 
 
@@ -511,6 +516,7 @@ def _job_batch(job: Job, p: dict, tmp: str, dev: _Device) -> dict:
             "seq_frames_per_s_incl_first_chunk": st[0]["batch"]["frames_per_s_total"], "warmup_s": warmup_s,
             "first_chunk_s": st[0]["timing_s"]["first_chunk_incl_compile"],
             "host_io_s": float(sum(s["timing_s"]["io"] for s in st)), "complete": all(s["complete"] for s in st),
+            **{k: st[0]["batch"].get(k) for k in ("keyframe_slots", "keyframe_rounds", "slot_occupancy")},
             **compiled, **mem}
 
 

@@ -56,9 +56,10 @@
 # 60.8 MiB of it opencv (skip it where cv2 already imports). The figures go to
 # benchmarks/RESULTS.md with the card's name.
 #
-# The dry run on the 2-core development VM (CI runs it after the tests): 4.0 min with a warm
-# compilation cache (load ~3 from other jobs); 46 min with an empty one (load 4-11: nine
-# programs to compile, 95-430 s each).
+# The dry run on the 2-core development VM (CI runs it after the tests): 1.6 min with a warm
+# compilation cache (load ~2 from other jobs); 5.7 min with its four run_batch programs to
+# compile (60-70 s each at load ~2); 46 min with an empty cache at load 4-11 (before the keyframe
+# scheduler: nine programs to compile, 95-430 s each).
 set -euo pipefail
 # (all in one function: bash has read the whole script before it runs a line of it)
 main() {
