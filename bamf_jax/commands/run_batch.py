@@ -72,11 +72,9 @@ def run(args: argparse.Namespace) -> int:
     names = _names(args.data)
     try:
         procs = _processes(args, len(names))
-        b = len(procs.mine(len(names)))
-        if args.keyframe_slots is not None and not 1 <= args.keyframe_slots <= b:
-            raise ValueError(f"--keyframe-slots: keyframe_slots={args.keyframe_slots} must be in 1..{b} (the batch)")
-        if args.keyframe_rounds is not None and args.keyframe_rounds < 1:
-            raise ValueError(f"--keyframe-rounds: keyframe_rounds={args.keyframe_rounds} must be >= 1")
+        from bamf_jax.slam.schedule import check_slots
+
+        check_slots(len(procs.mine(len(names))), args.keyframe_slots, args.keyframe_rounds)
     except ValueError as e:
         return fail(str(e))
     try:

@@ -86,7 +86,6 @@ class Records:
         if len(self.messages) < 50 and text not in self.messages:
             self.messages.append(text)
 
-
     def absorb(self, outs) -> list[dict]:
         """Fold a chunk of ``FrameOut`` (numpy, leading frame axis) into the records; returns
         the retired-keyframe records of the chunk, in order."""

@@ -43,7 +43,7 @@ from bamf_jax.slam.model import SlamModel
 from bamf_jax.slam.pipeline import init_state, scan_frames
 from bamf_jax.slam.records import Records
 from bamf_jax.slam.report import LoopTiming, Progress, RunResult, summarize
-from bamf_jax.slam.schedule import default_slots, scan_batch
+from bamf_jax.slam.schedule import check_slots, default_slots, scan_batch
 from bamf_jax.slam.state import EV
 
 
@@ -288,12 +288,10 @@ def run_batch(seqs: list[Sequence], cfg: SlamConfig, flow: str = "oracle", weigh
         raise ValueError("run_batch: no sequences")
     _check(None, chunk)
     devices = list(jax.local_devices()) if devices is None else list(devices)
+    check_slots(len(seqs), keyframe_slots, keyframe_rounds)
     slots, rounds = default_slots(len(seqs), devices[0].platform)
     slots = slots if keyframe_slots is None else keyframe_slots
     rounds = rounds if keyframe_rounds is None else keyframe_rounds
-    if not 1 <= slots <= len(seqs) or rounds < 1:
-        raise ValueError(f"keyframe_slots={slots} must be in 1..{len(seqs)} (the batch) and "
-                         f"keyframe_rounds={rounds} >= 1")
     built = [build(s, cfg, flow, weights, provider_kw) for s in seqs]
     model, params, prep = built[0]
     for (m, _, _), s in zip(built[1:], seqs[1:]):
@@ -313,6 +311,7 @@ def run_batch(seqs: list[Sequence], cfg: SlamConfig, flow: str = "oracle", weigh
     # where the final state lives: every leaf split along the lane axis over the mesh's devices
     on = [len(x.sharding.device_set) for x in jax.tree.leaves(state)]
     split = sharding is not None and all(x.sharding.is_equivalent_to(sharding, x.ndim) for x in jax.tree.leaves(state))
+    slot_stats = use.stats()
     results = []
     for b, lane in enumerate(lanes):
         r = _finish(lane, jax.tree.map(lambda x: x[b], state), model, prep, flow, progress)
@@ -320,6 +319,6 @@ def run_batch(seqs: list[Sequence], cfg: SlamConfig, flow: str = "oracle", weigh
         r.stats["batch"] = {"size": len(seqs), "devices": len(devices) if sharding is not None else 1, "wall_s": wall,
                             "state_devices": min(on), "state_sharded": bool(split),
                             "frames_per_s_total": sum(l.timing.done for l in lanes) / max(wall, 1e-9),
-                            **use.stats(), "lane_waiting_ticks": int(use.stats()["waiting_ticks"][b])}
+                            **slot_stats, "lane_waiting_ticks": (slot_stats["waiting_ticks"] or [0] * len(lanes))[b]}
         results.append(r)
     return results

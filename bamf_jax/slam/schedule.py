@@ -60,6 +60,15 @@ def default_slots(batch: int, platform: str) -> tuple[int, int]:
     return max(1, math.ceil(0.35 * batch)), 1
 
 
+def check_slots(batch: int, slots: int | None, rounds: int | None) -> None:
+    """Refuse ``keyframe_slots`` outside 1..``batch`` or ``keyframe_rounds`` below 1 (None: the
+    default, not checked)."""
+    if slots is not None and not 1 <= slots <= batch:
+        raise ValueError(f"keyframe_slots={slots} must be in 1..{batch} (the batch)")
+    if rounds is not None and rounds < 1:
+        raise ValueError(f"keyframe_rounds={rounds} must be >= 1")
+
+
 def _where(mask, a, b):
     """Per lane ``a`` where ``mask`` (B,) else ``b``; leaves that are the same value are kept."""
 
@@ -87,8 +96,7 @@ def scan_batch(model: SlamModel, params, state: SlamState, frames: FrameIn, *, s
     lane's processed frames are its chunk's first ones, in order, ``valid`` where a frame ran;
     not necessarily a prefix: a lane may wait) and the ticks' ``TickStats`` (T, …)."""
     B, T = frames.valid.shape[:2]
-    if not 1 <= slots <= B or rounds < 1:
-        raise ValueError(f"keyframe_slots={slots} must be in 1..{B} (the batch) and keyframe_rounds={rounds} >= 1")
+    check_slots(B, slots, rounds)
     lanes = jnp.arange(B)
     cheap = jax.vmap(lambda st, fr: front(model, params, st, fr))
     record = jax.vmap(lambda st, fr, f, m: non_keyframe(model, params, st, fr, f, m))

@@ -130,7 +130,7 @@ def test_an_edge_keeps_its_noise_while_it_lives(flow_scene):
     # (float32 rounding apart: XLA may vectorise the geometry of a two-edge call differently;
     # on jaxlib 0.12 it differs by 2e-6 px. Another noise draw would differ by ~0.5 px.)
     moved, _, _ = _oracle(flow_scene, e + [(2, 0, 1, 1)], frames=[2, 3, 0], pad=2, noise_px=0.5, seed=11)
-    np.testing.assert_allclose(ta, moved[:1], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(ta, moved[:1], rtol=0, atol=1e-5)
     # Frame 3 back as a new keyframe (id 103): new noise; another seed: new noise.
     assert not np.array_equal(ta, _oracle(flow_scene, e, keys=[0, 103], noise_px=0.5, seed=11)[0])
     assert not np.array_equal(ta, _oracle(flow_scene, e, noise_px=0.5, seed=12)[0])
