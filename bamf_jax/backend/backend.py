@@ -361,7 +361,7 @@ class Backend:
         prior = self.cfg.gravity_information if (self.inertial and not free_scale) else None
         res = optimize(self.rig, st.T_w_b, st.disps, rel, loop_edges, iters, prior,
                        linear_solver=self.cfg.linear_solver, imu=imu, free_scale=free_scale,
-                       edge_capacity=self.cfg.loop_edge_capacity)
+                       edge_capacity=self.cfg.loop_edge_capacity, chunk_iters=self.cfg.iters)
         dt = time.perf_counter() - t0
         ok = res["status"] == 0 and np.all(np.isfinite(res["T_w_b"])) and np.isfinite(res["scale"])
         if free_scale and not res["scale_sigma"] <= self.cfg.final_scale_max_sigma:

@@ -40,23 +40,30 @@ from bamf_jax.ba import (BAConfig, BAState, Factors, ImuFactors, PosePriors, Rep
 from bamf_jax.geometry import Rig, host_se3
 
 
-@functools.partial(jax.jit, static_argnames=("iters", "dense", "linear_solver", "free_scale"))
+@functools.partial(jax.jit, static_argnames=("iters", "dense", "linear_solver"))
 def _solve(rig: Rig, T, disps, pose_fixed, disp_fixed, rel: RelPoseFactors, priors: PosePriors, edges: ReprojFactors,
            iters: int, dense: bool = False, linear_solver: str = "pcg", imu: ImuFactors | None = None, v=None,
-           bias=None, motion_fixed=None, free_scale: bool = False, scale=1.0):
+           bias=None, motion_fixed=None, free_scale=False, scale=1.0, want_var=False):
+    """``free_scale`` and ``want_var`` (the scale's marginal variance, under a ``cond``) are
+    traced: the final optimisation and the online calls are one program (see ``optimize``)."""
     cfg = BAConfig(iters=iters, lm=1e-5, ep=1e-6, linear_solver=linear_solver, cg_iters=500, cg_tol=1e-7,
                    inertial=imu is not None)
     st = BAState.create(jaxlie.SE3(T), disps, v=v, bias=bias, scale=scale, pose_fixed=pose_fixed,
-                        disp_fixed=disp_fixed, motion_fixed=motion_fixed, scale_fixed=not free_scale)
+                        disp_fixed=disp_fixed, motion_fixed=motion_fixed, scale_fixed=jnp.logical_not(free_scale))
     factors = Factors(reproj=edges, relpose=rel, priors=priors, imu=imu)
     out, stats = solve(rig, st, factors, cfg, dense)
-    var = marginal_variance(rig, out, factors, cfg, T.shape[0] * 15) if free_scale else jnp.zeros((), T.dtype)
+    var = jnp.zeros((), T.dtype)
+    if imu is not None:  # the scale is free only with IMU factors
+        var = jax.lax.cond(jnp.logical_and(want_var, free_scale),
+                           lambda: marginal_variance(rig, out, factors, cfg, T.shape[0] * 15).astype(T.dtype),
+                           lambda: var)
     return out.T_w_b.wxyz_xyz, out.disps, out.v, out.bias, out.scale, var, stats.cost, stats.status
 
 
 def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edges: dict | None, iters: int,
              gravity_information: float | None = None, dense: bool = False, linear_solver: str = "pcg",
-             imu: dict | None = None, free_scale: bool = False, scale: float = 1.0, edge_capacity: int = 8) -> dict:
+             imu: dict | None = None, free_scale: bool = False, scale: float = 1.0, edge_capacity: int = 8,
+             chunk_iters: int | None = None) -> dict:
     """The semi-pose-graph BA of K keyframes.
 
     ``T_w_b`` (K, 7); ``disps`` (K, C, h, w); ``rel``: (i, j, T_ij (7,), Σ (6, 6)) with store
@@ -76,7 +83,15 @@ def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edg
     ``max(pow2, 4 ×`` that), the loop edges to ``edge_capacity`` (the backend's bound), so that
     a growing store changes the program only when the keyframe capacity doubles: each new
     program costs about 7 s on this CPU even from the persistent cache (tracing 1.9 s,
-    lowering 0.8 s, loading 4.4 s, Hilti 4 cameras), against 0.2–1 s for a call."""
+    lowering 0.8 s, loading 4.4 s, Hilti 4 cameras), against 0.2–1 s for a call.
+
+    ``chunk_iters``: the Gauss-Newton iterations of one compiled program; ``iters`` (a multiple
+    of it) run as ``iters / chunk_iters`` calls of that program, each starting where the last
+    ended (an iteration depends only on the state it starts from, so this is the same
+    solution). The backend passes its online calls' ``iters``, and ``free_scale`` and the
+    marginal variance are traced: its final optimisation (8 iterations, the scale free) runs
+    the program its online calls compiled, instead of a program of its own (26.6 s to compile
+    cold on the 2-core CPU, TUM-VI 128², 37 keyframes: ``benchmarks/bench_final_compile.py``)."""
     K = T_w_b.shape[0]
     Kc = next_pow2(K, 64)
     T = np.zeros((Kc, 7), np.float32)
@@ -148,9 +163,20 @@ def optimize(rig: Rig, T_w_b: np.ndarray, disps: np.ndarray, rel: list, loop_edg
                         scale=jnp.asarray(scale, jnp.float32))
     if free_scale and not inertial:
         raise ValueError("pgo.optimize: free_scale needs IMU factors (the scale enters only them)")
-    T_out, D_out, v_out, b_out, s_out, s_var, cost, status = jax.device_get(_solve(
-        rig, jnp.asarray(T), jnp.asarray(D), jnp.asarray(pose_fixed), jnp.asarray(disp_fixed), rel_f, priors, edges,
-        iters=iters, dense=dense, linear_solver=linear_solver, free_scale=free_scale, **inertial))
+    chunk = chunk_iters if chunk_iters and iters % chunk_iters == 0 else iters
+    T_d, D_d = jnp.asarray(T), jnp.asarray(D)
+    costs, status = [], 0
+    for c in range(iters // chunk):
+        T_d, D_d, v_d, b_d, s_d, s_var, cost, st = _solve(
+            rig, T_d, D_d, jnp.asarray(pose_fixed), jnp.asarray(disp_fixed), rel_f, priors, edges,
+            iters=chunk, dense=dense, linear_solver=linear_solver, free_scale=jnp.asarray(free_scale),
+            want_var=jnp.asarray(c == iters // chunk - 1), **inertial)
+        if inertial:  # the next chunk starts from this one's motion and scale
+            inertial = {**inertial, "v": v_d, "bias": b_d, "scale": s_d}
+        costs.append(cost if c == 0 else cost[1:])  # a chunk's first cost is the last one's final cost
+        status = status | st
+    T_out, D_out, v_out, b_out, s_out, s_var, cost, status = jax.device_get(
+        (T_d, D_d, v_d, b_d, s_d, s_var, jnp.concatenate(costs), status))
     return dict(T_w_b=np.asarray(T_out[:K], np.float64), disps=np.asarray(D_out[:K], np.float32),
                 v=np.asarray(v_out[:K], np.float64), bias=np.asarray(b_out[:K], np.float64), scale=float(s_out),
                 scale_sigma=float(np.sqrt(s_var)) if free_scale and s_var >= 0 else (np.nan if free_scale else 0.0),

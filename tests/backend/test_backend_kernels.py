@@ -363,6 +363,34 @@ def test_scale_marginal_variance_matches_the_profile_cost():
     assert held["scale"] == 1.0 and held["scale_sigma"] == 0.0
 
 
+def test_final_optimisation_in_chunks_is_one_program_and_the_same_solution():
+    """The final optimisation's 8 iterations as two calls of the online program's 4
+    (``chunk_iters``): the same poses, scale, its σ and costs as one 8-iteration program, and no
+    program compiled beyond the online one (a held-scale call of 4 first, as a loop's call
+    during a run; then the free-scale 8 in chunks hits the jit cache)."""
+    from bamf_jax.backend import pgo
+
+    truth, v, links, _, _ = _imu_gap_problem()
+    rig = scene.make_rig(1)
+    D = np.ones((12, 1, scene.H, scene.W), np.float32)
+    imu = dict(links=links, v=v, bias=np.zeros((12, 6)), gravity=9.81)
+    rel = _all_links(truth)
+    start = truth.copy()
+    start[1:, 4:] += 0.02 * np.arange(1, 12)[:, None]  # a drift to remove
+    one = optimize(rig, start, D, rel, None, iters=8, imu=imu, free_scale=True)
+    optimize(rig, start, D, rel, None, iters=4, imu=imu, gravity_information=1e3)  # the online call
+    before = pgo._solve._cache_size()
+    two = optimize(rig, start, D, rel, None, iters=8, imu=imu, free_scale=True, chunk_iters=4)
+    assert pgo._solve._cache_size() == before, "the chunked final call compiled a program of its own"
+    np.testing.assert_allclose(two["T_w_b"], one["T_w_b"], atol=1e-5)
+    np.testing.assert_allclose(two["v"], one["v"], atol=1e-5)
+    np.testing.assert_allclose(two["scale"], one["scale"], rtol=1e-6)
+    np.testing.assert_allclose(two["scale_sigma"], one["scale_sigma"], rtol=1e-3)
+    np.testing.assert_allclose(two["cost"], one["cost"], rtol=1e-4)
+    assert two["cost"].shape == (9,) and two["status"] == one["status"] == 0
+    assert two["scale_sigma"] > 0 and abs(two["scale"] - 1.0) < 1e-2
+
+
 def test_final_scale_is_not_applied_where_the_imu_does_not_observe_it():
     """At constant velocity the IMU cannot tell the map's size (a larger map with faster
     velocities fits it as well): the scale's σ is far above the bound, so the backend keeps the
