@@ -25,19 +25,18 @@ class Interrupted(BaseException):
         return 128 + self.signum
 
 
-def abort(prog: str, signum: int) -> None:
+def abort(prog: str, signum: int, kept: str = "nothing of this run was published") -> None:
     """End the process at once (a second SIGINT/SIGTERM): the temporary files in flight are
-    removed, a line says so, and the exit status is 128 + signum. ``os._exit`` unwinds nothing,
-    so no exception is raised inside XLA or its callbacks (where a raise was swallowed, or, during
-    a compile, ended in a segmentation fault)."""
+    removed, a line says so and what is ``kept``, and the exit status is 128 + signum.
+    ``os._exit`` unwinds nothing, so no exception is raised inside XLA or its callbacks (where a
+    raise was swallowed, or, during a compile, ended in a segmentation fault)."""
     from bamf_jax.io._atomic import remove_temporaries
 
     gone = remove_temporaries()
     what = f"{len(gone)} temporary file(s) removed" if gone else "no temporary files were left"
     try:
         sys.stdout.flush()
-        sys.stderr.write(f"\n{prog}: second {signal.Signals(signum).name}: exiting now; {what}; "
-                         "nothing of this run was published\n")
+        sys.stderr.write(f"\n{prog}: second {signal.Signals(signum).name}: exiting now; {what}; {kept}\n")
         sys.stderr.flush()
     finally:
         os._exit(128 + int(signum))
@@ -73,16 +72,27 @@ class signals_raise:
 
 
 class StopFlag:
-    """Context: the first SIGINT/SIGTERM only sets a flag that the SLAM loop polls between
-    device calls (``bamf_jax.slam.run(stop=...)``), so the frames processed so far are kept and
-    written as a partial result; a second signal ends the process at once (``abort``)."""
+    """Context: the first SIGINT/SIGTERM only sets a flag that the command's loop polls between
+    device calls (``bamf_jax.slam.run(stop=...)``, ``bamf_jax.train.train(stop=...)``, ``bamf
+    synth``'s frame loop), so nothing is raised inside XLA or its callbacks and the work done so
+    far is kept (a partial result, a checkpoint) or, where nothing can be kept, removed; a
+    second signal ends the process at once (``abort``). ``after`` and ``then`` finish the first
+    signal's line ("stopping after {after} and {then}"); ``kept`` is what the abort line says
+    survives (the loop may update it as it goes, e.g. the last checkpoint written)."""
 
-    def __init__(self, prog: str):
-        self.prog = prog
+    def __init__(self, prog: str, after: str = "this frame", then: str = "writing the partial result",
+                 kept: str = "nothing of this run was published"):
+        self.prog, self.after, self.then, self.kept = prog, after, then, kept
         self.signum: int | None = None
 
     def __call__(self) -> bool:
         return self.signum is not None
+
+    def check(self) -> None:
+        """Raise :class:`Interrupted` if a signal was seen (a loop with nothing to keep: the
+        atomic writers' cleanup removes what it wrote)."""
+        if self.signum is not None:
+            raise Interrupted(self.signum)
 
     @property
     def exit_code(self) -> int:
@@ -90,10 +100,10 @@ class StopFlag:
 
     def _handle(self, signum, frame):
         if self.signum is not None or _ARMED["signum"] is not None:
-            abort(self.prog, signum)
+            abort(self.prog, signum, self.kept)
         self.signum = _ARMED["signum"] = int(signum)
-        print(f"\n{self.prog}: {signal.Signals(signum).name}: stopping after this frame and writing the partial "
-              "result (send it again to abort without writing)", file=sys.stderr, flush=True)
+        print(f"\n{self.prog}: {signal.Signals(signum).name}: stopping after {self.after} and {self.then} "
+              "(send it again to abort now)", file=sys.stderr, flush=True)
 
     def __enter__(self):
         self._old, self._armed = {}, _ARMED["signum"]

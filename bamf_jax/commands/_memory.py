@@ -99,3 +99,53 @@ def check_fits(est: Estimate, option: str, value: str) -> None:
         raise ValueError(f"{option} {value}: would need about {gb(est.total)} of memory ({est.cameras} camera(s) x "
                          f"{est.pixels:,} px x {est.per_pixel} B + {gb(est.base)}), but this machine has {gb(n)} "
                          f"available ({source}); choose a smaller size")
+
+
+# --- memory mappings -------------------------------------------------------------------------
+# XLA's CPU backend loads every compiled kernel as its own object with about three memory
+# mappings (code, read-only data, data): a large program needs tens of thousands. The default
+# training step (7 frames, 15 unrolled iterations, 24 edges, 128x128) peaked at 27.5k mappings
+# while compiling on the 2-core development machine (benchmarks/bench_train_default.py). Linux
+# caps a process at vm.max_map_count (65530 by default); past it mmap fails inside XLA, which
+# ends in a segmentation fault, not an error.
+MAP_COUNT_LIMIT_FILE = "/proc/sys/vm/max_map_count"
+
+
+def map_count() -> int | None:
+    """Memory mappings of this process now (``/proc/self/maps`` lines); None off Linux."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return None
+
+
+def map_limit() -> int | None:
+    try:
+        with open(MAP_COUNT_LIMIT_FILE) as f:
+            return int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+class MapWatch:
+    """Polled while a large program compiles (``check()``, cheap enough each second): once the
+    process holds more than ``fraction`` of ``vm.max_map_count`` mappings, ``check`` returns the
+    one-line explanation to print before ending the process with an error, instead of the
+    segmentation fault XLA gives when the limit is reached; None while there is room."""
+
+    def __init__(self, fraction: float = 0.92, limit: int | None = None):
+        self.limit = map_limit() if limit is None else limit
+        self.fraction = fraction
+        self.peak = 0
+
+    def check(self, count: int | None = None) -> str | None:
+        n = map_count() if count is None else count
+        if n is None or not self.limit:
+            return None
+        self.peak = max(self.peak, n)
+        if n <= self.fraction * self.limit:
+            return None
+        return (f"the compile holds {n} memory mappings of the {self.limit} that vm.max_map_count allows; "
+                "XLA crashes (segmentation fault) when they run out. Raise the limit (sudo sysctl -w "
+                "vm.max_map_count=262144) or compile a smaller program (fewer --iters, --frames or --edges)")

@@ -96,26 +96,88 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"bamf train: error: {e}", file=sys.stderr)
         return 2
-    from bamf_jax.commands._common import enable_compilation_cache
+    import os
+
+    from bamf_jax.commands._common import StopFlag, enable_compilation_cache
+    from bamf_jax.commands._memory import MapWatch
+    from bamf_jax.io._atomic import remove_on_abort
     from bamf_jax.train import train
 
     enable_compilation_cache()
+    out = Path(args.out)
+    # A new run's OUT holds nothing of value until its first checkpoint (it was absent, empty,
+    # or cleared by --overwrite): a stop or an abort before then leaves it as it was.
+    fresh, created = not args.resume, not out.exists()
     print(f"training {cfg.n_frames}-frame clips of {cfg.cameras} camera(s) of {cfg.rig} at {cfg.size[0]}x{cfg.size[1]}, "
           f"batch {cfg.batch}, {cfg.iters} iterations, {cfg.edges} edge slots, {cfg.steps} steps -> {args.out}",
           file=sys.stderr)
-    try:
-        res = train(args.out, cfg, init=args.init, resume=args.resume, progress=not args.no_progress,
-                    eval_every=args.eval_every, eval_clips=args.eval_clips, max_minutes=args.max_minutes)
-    except ValueError as e:
-        print(f"bamf train: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt as e:
-        print(f"bamf train: interrupted; resume with `bamf train {args.out} --resume --steps {cfg.steps} ...`",
-              file=sys.stderr)
-        return 128 + getattr(e, "signum", 2)  # 130 for SIGINT, 143 for SIGTERM
+    resume_hint = f"resume with `bamf train {args.out} --resume --steps {cfg.steps}`"
+    with StopFlag("bamf train", after="this step (a compile in progress finishes first)",
+                  then="saving its checkpoint",
+                  kept=("the checkpoint in OUT is unchanged" if not fresh else "nothing of this run was kept"
+                        if created else f"{out} holds only this run's config.json")) as stop:
+
+        def kept(step):  # a checkpoint is on disk: OUT is a result now, and an abort keeps it
+            remove_on_abort(out, remove=False)
+            stop.kept = f"the checkpoint of step {step} in {out} is kept; {resume_hint}"
+
+        watch = MapWatch()
+
+        def maps_left():  # XLA segfaults when vm.max_map_count runs out: an error line instead
+            msg = watch.check()
+            if msg is None:
+                return
+            print(f"\nbamf train: error: {msg}; {stop.kept}", file=sys.stderr, flush=True)
+            if fresh and not (out / "checkpoint.msgpack").exists():
+                _clear_new_run(out, created)
+            os._exit(1)  # the step's thread is inside XLA: nothing can unwind it
+
+        if created:
+            out.mkdir(parents=True)
+            remove_on_abort(out)
+        try:
+            res = train(args.out, cfg, init=args.init, resume=args.resume, progress=not args.no_progress,
+                        eval_every=args.eval_every, eval_clips=args.eval_clips, max_minutes=args.max_minutes,
+                        stop=stop, on_checkpoint=kept, while_waiting=maps_left)
+        except ValueError as e:
+            print(f"bamf train: error: {e}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:  # a signal outside the flag's reach (not the main thread)
+            print(f"bamf train: interrupted; {resume_hint} ...", file=sys.stderr)
+            return 130
+        finally:
+            if fresh and not (out / "checkpoint.msgpack").exists():
+                _clear_new_run(out, created)
+        if res["stopped"]:
+            sig = "SIGINT" if stop.exit_code == 130 else "SIGTERM"
+            if (out / "checkpoint.msgpack").exists() and res["step"] > 0:
+                print(f"bamf train: {sig}: stopped at step {res['step']} of {cfg.steps}; kept the checkpoint of "
+                      f"step {res['step']} in {out}; {resume_hint}", file=sys.stderr)
+            elif fresh:
+                print(f"bamf train: {sig}: stopped before the first step ended; nothing was kept"
+                      f"{f' ({out} removed)' if created else ''}", file=sys.stderr)
+            else:
+                print(f"bamf train: {sig}: stopped before a step ended; the checkpoint in {out} is unchanged",
+                      file=sys.stderr)
+            return stop.exit_code
     m = res["metrics"]
     print(f"step {res['step']} in {res['seconds']:.0f} s: " + ", ".join(f"{k} {v:.4g}" for k, v in sorted(m.items())))
     print(f"  params      {Path(args.out) / 'params.msgpack'}  (bamf run --flow rft --weights ...)")
     print(f"  checkpoint  {Path(args.out) / 'checkpoint.msgpack'}")
     print(f"  curves      {Path(args.out) / 'loss_curves.png'}")
     return 0
+
+
+def _clear_new_run(out, created: bool) -> None:
+    """A new run stopped or failed before its first checkpoint: remove what it wrote (OUT itself
+    if this command made it, else OUT's entries: it was empty, or cleared by --overwrite)."""
+    import shutil
+
+    from bamf_jax.io._atomic import remove_on_abort
+
+    remove_on_abort(out, remove=False)
+    if created:
+        shutil.rmtree(out, ignore_errors=True)
+        return
+    for p in out.iterdir():
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() and not p.is_symlink() else p.unlink(missing_ok=True)

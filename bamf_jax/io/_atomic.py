@@ -34,6 +34,13 @@ def _tmp_sibling(path: Path, is_dir: bool) -> Path:
     return tmp
 
 
+def remove_on_abort(path: str | os.PathLike, remove: bool = True) -> None:
+    """Count ``path`` (a folder this process created and has not yet made a result of, e.g. a
+    training run's OUT before its first checkpoint) among the temporaries that an abort
+    removes; ``remove=False`` takes it off again (it now holds something to keep)."""
+    (_LIVE.add if remove else _LIVE.discard)(Path(path))
+
+
 def remove_temporaries() -> list[Path]:
     """Delete every temporary sibling still in flight (the process is about to end without
     unwinding); returns what was removed."""

@@ -20,7 +20,6 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import json
-import signal
 import sys
 import time
 from pathlib import Path
@@ -84,6 +83,9 @@ def _mesh_for(cfg: TrainConfig):
 _STEP_FNS: dict = {}
 
 
+COMPILING = "compiling the training step for this configuration (first run only, cached afterwards)"
+
+
 def _step_fn(cfg: TrainConfig, rig, optimizer, mesh):
     """The jitted step, one per program-relevant config in this process: a resumed or repeated
     ``train`` call in the same process reuses the compiled step instead of compiling (or loading
@@ -93,6 +95,48 @@ def _step_fn(cfg: TrainConfig, rig, optimizer, mesh):
     if key not in _STEP_FNS:
         _STEP_FNS[key] = (rig, make_train_step(cfg, rig, optimizer, mesh))
     return _STEP_FNS[key][1]
+
+
+def _run_step(step_fn, params, opt_state, batch, lr, first: bool):
+    """One optimiser step, its metrics fetched (so the worker, not the main thread, waits for
+    the device); the first one says that it compiles, with its elapsed time every 5 s."""
+    import contextlib
+
+    from bamf_jax.slam.report import Progress
+
+    with Progress(1).busy(COMPILING) if first else contextlib.nullcontext():
+        new_params, new_opt, m = step_fn(params, opt_state, batch, lr)
+        m = {k: float(v) for k, v in m.items()}
+    return new_params, new_opt, m
+
+
+def _in_worker(while_waiting, fn, *args, **kw):
+    """``fn(*args, **kw)`` on a worker thread, the main thread waiting in Python (and calling
+    ``while_waiting()``, if given, about once a second). Why: a signal's Python handler runs
+    only on the main thread, between bytecodes; a step called there holds it inside XLA for the
+    whole first compile (minutes on a 2-core CPU), so ``bamf train``'s first-signal line came
+    only after it, and a second signal could not end the process."""
+    import threading
+
+    box: dict = {}
+
+    def target():
+        try:
+            box["out"] = fn(*args, **kw)
+        except BaseException as e:  # re-raised on the caller's thread
+            box["err"] = e
+
+    th = threading.Thread(target=target, name="bamf-train-step", daemon=True)
+    th.start()
+    ticks = 0
+    while th.is_alive():
+        th.join(0.25)
+        ticks += 1
+        if while_waiting is not None and ticks % 4 == 0:
+            while_waiting()
+    if "err" in box:
+        raise box["err"]
+    return box["out"]
 
 
 def _truncate_rows(out: Path, step: int) -> None:
@@ -198,12 +242,20 @@ class _Progress:
 
 def train(out: str | Path, cfg: TrainConfig, *, init: str = "random", resume: bool = False, progress: bool = True,
           eval_every: int = 0, eval_clips: int = 4, stop_after: int | None = None, max_minutes: float | None = None,
-          log=None) -> dict:
-    """Train (or resume) in ``out``; returns ``{"step", "metrics" (last), "seconds"}``.
+          log=None, stop=None, on_checkpoint=None, while_waiting=None) -> dict:
+    """Train (or resume) in ``out``; returns ``{"step", "metrics" (last), "seconds", "stopped"}``.
 
     ``stop_after``: return after this many steps of this call (tests of resuming);
-    ``max_minutes``: return (with a checkpoint) once this much wall time has passed."""
+    ``max_minutes``: return (with a checkpoint) once this much wall time has passed;
+    ``stop``: a callable polled before every step (``bamf train``'s first-signal flag,
+    ``commands._common.StopFlag``): once true, the loop saves the checkpoint of the last step
+    that ran and returns with ``stopped`` true (a step in flight, or its first compile, finishes
+    first: nothing is raised inside XLA); ``on_checkpoint(step)`` is called after each
+    checkpoint is written; ``while_waiting()`` is called about once a second while a step runs
+    (``bamf train``'s watch on the process's memory mappings during the compile). A ``KeyboardInterrupt`` (a library caller's Ctrl-C) saves the
+    checkpoint and propagates."""
     log = log or (lambda s: print(s, file=sys.stderr))
+    stop = stop or (lambda: False)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     optimizer = make_optimizer(cfg)
@@ -239,14 +291,12 @@ def train(out: str | Path, cfg: TrainConfig, *, init: str = "random", resume: bo
     csv_fields = ["step", "time_s"]
     bar = _Progress(cfg.steps, start, progress)
     last: dict = {}
-    stopping = {"flag": False}
 
-    def on_term(signum, frame):  # SIGTERM: finish like Ctrl-C, the signal named for the exit status
-        e = KeyboardInterrupt("SIGTERM")
-        e.signum = int(signum)
-        raise e
+    def save(step):
+        ckpt.save_checkpoint(out, cfg, step, params, opt_state)
+        if on_checkpoint is not None:
+            on_checkpoint(step)
 
-    old = signal.signal(signal.SIGTERM, on_term) if _main_thread() else None
     pool = concurrent.futures.ThreadPoolExecutor(1)
     step = start
     t_start = time.perf_counter()
@@ -254,11 +304,12 @@ def train(out: str | Path, cfg: TrainConfig, *, init: str = "random", resume: bo
         if eval_every and start == 0:
             _eval_row(out, 0, params, cfg, held, log)
         nxt = pool.submit(batch_for_step, cfg, step) if step < cfg.steps else None
-        while step < cfg.steps and not stopping["flag"]:
+        while step < cfg.steps and not stop():
             batch = nxt.result()
             nxt = pool.submit(batch_for_step, cfg, step + 1) if step + 1 < cfg.steps else None
-            new_params, new_opt, m = step_fn(params, opt_state, shard_batch(batch, mesh), step_lr(cfg, step))
-            m = {k: float(v) for k, v in m.items()}
+            new_params, new_opt, m = _in_worker(while_waiting, _run_step, step_fn, params, opt_state,
+                                                shard_batch(batch, mesh), step_lr(cfg, step),
+                                                first=step == start and progress)
             params, opt_state, step = new_params, new_opt, step + 1
             row = {"step": step, "time_s": round(time.perf_counter() - t_start, 3), **m}
             if len(csv_fields) == 2:
@@ -270,8 +321,8 @@ def train(out: str | Path, cfg: TrainConfig, *, init: str = "random", resume: bo
                 log(f"\nstep {step}: non-finite metrics {m}; stopping (the last checkpoint is kept)")
                 raise FloatingPointError(f"non-finite loss at step {step}")
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-                ckpt.save_checkpoint(out, cfg, step, params, opt_state)
-            if eval_every and (step % eval_every == 0 or step == cfg.steps):
+                save(step)
+            if eval_every and (step % eval_every == 0 or step == cfg.steps) and not stop():
                 _eval_row(out, step, params, cfg, held, log)
                 plot_curves(out)
             if stop_after is not None and step - start >= stop_after:
@@ -281,22 +332,20 @@ def train(out: str | Path, cfg: TrainConfig, *, init: str = "random", resume: bo
                 break
     except KeyboardInterrupt:
         log(f"\ninterrupted: saving the checkpoint of step {step}")
-        ckpt.save_checkpoint(out, cfg, step, params, opt_state)
+        save(step)
         plot_curves(out)
         raise
     finally:
         pool.shutdown(wait=False, cancel_futures=True)
-        if old is not None:
-            signal.signal(signal.SIGTERM, old)
-    ckpt.save_checkpoint(out, cfg, step, params, opt_state)
+    stopped = bool(stop())
+    if stopped and step == start:
+        # No step ran: nothing new to keep (a fresh run's caller removes what it made).
+        return {"step": step, "metrics": last, "seconds": time.perf_counter() - t_start, "stopped": True}
+    if stopped:
+        log(f"\nstopping: saving the checkpoint of step {step}")
+    save(step)
     plot_curves(out)
-    return {"step": step, "metrics": last, "seconds": time.perf_counter() - t_start}
-
-
-def _main_thread() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
+    return {"step": step, "metrics": last, "seconds": time.perf_counter() - t_start, "stopped": stopped}
 
 
 def _eval_row(out: Path, step: int, params, cfg: TrainConfig, held: list, log) -> dict:

@@ -126,26 +126,32 @@ def test_non_finite_flow_stops_the_run_with_an_error_and_a_partial_set(synth_dir
     assert leftover_temporaries(out) == []
 
 
-def _signalled(argv: list[str], when, signals: int, stream: str, env: dict | None = None) -> tuple[int, str]:
+def _signalled(argv: list[str], when, signals: int, stream: str, env: dict | None = None,
+               signum: int = signal.SIGTERM, timing: dict | None = None) -> tuple[int, str]:
     """``bamf ARGV`` in a subprocess; at the first line of ``stream`` for which ``when(line)``,
-    ``signals`` SIGTERMs one second apart. Returns (exit status, its stderr)."""
+    ``signals`` times ``signum`` one second apart. Returns (exit status, its stderr); ``timing``
+    (if given) gets ``after_last_signal_s``, the seconds from the last signal to the exit."""
     import time
 
     proc = subprocess.Popen([sys.executable, "-m", "bamf_jax.cli", *argv], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env, cwd=Path(__file__).resolve().parents[2])
     seen = []
+    sent = None
     try:
         for line in getattr(proc, stream):
             seen.append(line)
             if when(line):
                 for k in range(signals):
                     time.sleep(1.0 if k else 0.0)
-                    proc.send_signal(signal.SIGTERM)
+                    proc.send_signal(signum)
+                sent = time.perf_counter()
                 break
-        out, err = proc.communicate(timeout=120)
+        out, err = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
             proc.kill()
+    if timing is not None and sent is not None:
+        timing["after_last_signal_s"] = time.perf_counter() - sent
     return proc.returncode, ("".join(seen) if stream == "stderr" else "") + err
 
 
