@@ -59,10 +59,14 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"bamf train-eval: error: {e}", file=sys.stderr)
         return 2
+    from bamf_jax.slam.report import Progress
     from bamf_jax.train import evaluate, heldout_clips
 
-    clips = heldout_clips(cfg, args.clips, seed=args.seed)
-    res = evaluate(params, cfg, clips)
+    # Never silent: rendering the clips and the unroll's first compile take minutes on a 2-core CPU.
+    with Progress(1).busy(f"bamf train-eval: {args.clips} held-out clip(s), the unroll compiled on its first run "
+                          "for this configuration (cached afterwards)"):
+        clips = heldout_clips(cfg, args.clips, seed=args.seed)
+        res = evaluate(params, cfg, clips)
     m = res["mean"]
     if args.plot:
         from bamf_jax.train.figures import clip_flow_error, plot_flow_error

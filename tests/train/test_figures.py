@@ -35,3 +35,14 @@ def test_the_picture_never_replaces_the_params(tmp_path, capsys):
     assert main(["train-eval", str(params), "--plot", str(params)]) == 2
     err = capsys.readouterr().err
     assert "--plot" in err and "is the input PARAMS" in err and params.read_bytes() == b"not read"
+
+
+def test_train_eval_says_what_it_runs(capsys):
+    """``bamf train-eval`` renders its clips and compiles the unroll (minutes at the defaults on
+    a 2-core CPU): a line says so at once, then the elapsed time, then the metrics."""
+    from bamf_jax.cli import main
+
+    assert main(["train-eval", "random", "--frames", "3", "--iters", "1", "--clips", "1"]) == 0
+    cap = capsys.readouterr()
+    assert "bamf train-eval: 1 held-out clip(s)" in cap.err and "done in" in cap.err, cap.err
+    assert "EPE" in cap.out and "pose error" in cap.out, cap.out
