@@ -11,6 +11,17 @@ ATE, the final-position error (the last frame's error after that alignment), the
 after a Sim3 alignment and its scale (how much of the error is the map's scale), keyframes, loops
 accepted / rejected (by reason), backend seconds per stage, store bytes per keyframe, wall
 time and peak RSS. One JSON line per mode is appended to ``benchmarks/logs/issue13/bench_slam.jsonl``.
+
+SLAM rows carry ``loop_labels``: every verified loop candidate labelled from the simulator's
+truth (``label_candidates``: a true loop by the keyframes' true overlap, an accepted loop correct
+by its refined relative pose's error), the detector's precision and recall, and the right
+estimates a check rejected, by reason.
+
+    python benchmarks/bench_slam.py --suite heldout --modes vo,vo-slam,vio,slam --log LOG [--skip-done]
+
+runs the held-out loop-closure suite (``SUITE``, issue 28: TUM-VI room2-5 x 2 seeds and Hilti
+exp06, 60 s each; room2/room3 to tune on, the rest held out) and prints per-sequence ratios,
+medians per split and the pooled loop precision (``--summary``: only the summary of LOG's rows).
 """
 
 from __future__ import annotations
@@ -58,6 +69,87 @@ def hilti_score(res, syn) -> dict | None:
     return {"score": float(sc.score), "points": len(inside), "errors_cm": [float(100 * e) for e in sc.errors]}
 
 
+# Loop labels against the simulator's truth (issue 28). A verified candidate is a true loop when
+# its two keyframes see the same surfaces: of keyframe a's camera-0 pixels (every 8th, the
+# frontend's grid), with their true ranges, at least TRUE_OVERLAP reproject into one of keyframe
+# b's cameras under the true poses (occlusion not modelled). An accepted loop is correct when its
+# refined relative pose is within CORRECT_DEG / CORRECT_M of the truth (its translation times the
+# map's scale, the Sim3 alignment's, about 1 in VIO).
+TRUE_OVERLAP = 0.3
+CORRECT_DEG, CORRECT_M = 3.0, 0.10
+
+
+def true_overlap(syn, key_a: int, key_b: int, stride: int = 8) -> float:
+    """The fraction of keyframe a's camera-0 grid pixels with a true range that reproject into
+    any camera of keyframe b, under the simulator's poses."""
+    import jax.numpy as jnp
+    import jaxlie
+
+    from bamf_jax.geometry.reproject import reproject
+
+    rig = syn.calibration.rig
+    gt = syn.frame_ground_truth.wxyz_xyz
+    rng = np.asarray(syn.frame(key_a)[1][0], np.float64)[stride // 2 :: stride, stride // 2 :: stride]
+    v, u = np.mgrid[stride // 2 : rng.shape[0] * stride : stride, stride // 2 : rng.shape[1] * stride : stride]
+    uv = jnp.asarray(np.stack([u, v], -1), jnp.float32)
+    has = rng > 0
+    disp = jnp.asarray(np.where(has, 1.0 / np.maximum(rng, 1e-6), 0.0), jnp.float32)
+    seen = np.zeros(rng.shape, bool)
+    Ta, Tb = jaxlie.SE3(jnp.asarray(gt[key_a], jnp.float32)), jaxlie.SE3(jnp.asarray(gt[key_b], jnp.float32))
+    for cb in range(rig.num_cameras):
+        _, ok = reproject(rig.camera(0), rig.camera(cb), Ta, Tb, rig.extrinsic(0), rig.extrinsic(cb), disp, uv)
+        seen |= np.asarray(ok)
+    return float(np.sum(seen & has) / max(np.sum(has), 1))
+
+
+def _rel_error(T_ab_est, T_ab_true, scale: float) -> tuple[float, float]:
+    """(rotation error in degrees, translation error in metres) of an estimated relative pose."""
+    from bamf_jax.geometry import host_se3
+
+    R = host_se3.quat_to_matrix(T_ab_est[:4]).T @ host_se3.quat_to_matrix(T_ab_true[:4])
+    ang = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+    return ang, float(np.linalg.norm(scale * np.asarray(T_ab_est[4:]) - np.asarray(T_ab_true[4:])))
+
+
+def label_candidates(candidates: list[dict], syn, scale: float) -> dict:
+    """Every verified loop candidate labelled from the simulator's ground truth: true or not (its
+    keyframes' true overlap, ``true_overlap``, at least ``TRUE_OVERLAP``), and for those the refinement
+    reached, the error of the refined relative pose. Returns the per-candidate rows and the
+    detector's precision (correct accepted / accepted) and recall (accepted true / true)."""
+    from bamf_jax.geometry import host_se3
+
+    gt = syn.frame_ground_truth.wxyz_xyz
+    rows = []
+    for c in candidates:
+        T_true = host_se3.compose(host_se3.inverse(gt[c["key_a"]]), gt[c["key_b"]])
+        R = host_se3.quat_to_matrix(T_true[:4])
+        true_deg = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+        true_m = float(np.linalg.norm(T_true[4:]))
+        overlap = true_overlap(syn, c["key_a"], c["key_b"])
+        row = {"key_a": c["key_a"], "key_b": c["key_b"], "detector": c["detector"], "outcome": c["outcome"],
+               "true_rot_deg": true_deg, "true_t_m": true_m, "true_overlap": overlap,
+               "true_loop": bool(overlap >= TRUE_OVERLAP)}
+        if c["T_ab"] is not None:
+            row["err_rot_deg"], row["err_t_m"] = _rel_error(np.asarray(c["T_ab"]), T_true, scale)
+            row["correct"] = bool(row["err_rot_deg"] < CORRECT_DEG and row["err_t_m"] < CORRECT_M)
+        rows.append(row)
+    acc = [r for r in rows if r["outcome"] == "accepted"]
+    true = [r for r in rows if r["true_loop"]]
+    wrong = [r for r in acc if not r.get("correct", False)]
+    missed: dict[str, int] = {}
+    for r in true:
+        if r["outcome"] != "accepted" and r.get("correct", False):  # a right estimate that was rejected
+            missed[r["outcome"]] = missed.get(r["outcome"], 0) + 1
+    return {"candidates": len(rows), "true_candidates": len(true), "accepted": len(acc),
+            "accepted_correct": len(acc) - len(wrong), "accepted_wrong": len(wrong),
+            "precision": (len(acc) - len(wrong)) / len(acc) if acc else None,
+            "recall": sum(r["true_loop"] for r in acc) / len(true) if true else None,
+            "rejected_but_right_by_reason": missed,
+            "accepted_err_rot_deg_median": float(np.median([r["err_rot_deg"] for r in acc])) if acc else None,
+            "accepted_err_t_m_median": float(np.median([r["err_t_m"] for r in acc])) if acc else None,
+            "rows": rows}
+
+
 def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi", backend_kw: dict | None = None,
              slam_kw: dict | None = None, flow: str = "classical") -> dict:
     from bamf_jax.backend import BackendConfig, attach
@@ -93,7 +185,8 @@ def run_mode(syn, mode: str, size: int, progress: bool, rig: str = "tumvi", back
                    loops_detail=[((lp["t_a_ns"] - t0) * 1e-9, (lp["t_b_ns"] - t0) * 1e-9, lp["detector"],
                                   lp["distance_px"]) for lp in res.loops],
                    frame_distance_threshold_px=b["frame_distance_threshold_px"], final_scale=b["final_scale"],
-                   last_ba=b["ba_calls_detail"][-1] if b["ba_calls_detail"] else None)
+                   last_ba=b["ba_calls_detail"][-1] if b["ba_calls_detail"] else None,
+                   loop_labels=label_candidates(res.loop_candidates or [], syn, s.alignment.scale))
     return out
 
 
@@ -175,6 +268,110 @@ def pgo_scaling(sizes=(128, 256, 512, 1024), iters: int = 4) -> None:
               f"{times['cholesky'] / times['pcg']:.1f}x | {diff:.1e} |", flush=True)
 
 
+def make_sequence(args):
+    """The synthetic sequence of ``args`` (rig, traj or motion, offset, duration, size, seed,
+    blockage, lazy); sets ``args.traj`` to the trajectory's name."""
+    from bamf_jax.sim import SimConfig, synthesize
+
+    extra = {}
+    if args.blockage:
+        b0, b1 = (float(x) for x in args.blockage.split(","))
+        cams = 4 if args.rig == "hilti" else 2
+        extra["blockage"] = tuple((c, b0, b1) for c in range(cams))
+    if args.rig == "hilti":
+        args.traj = "exp06"
+        return synthesize(SimConfig(rig="hilti2022_4cam", size=(args.size, args.size * 3 // 4), trajectory=str(HILTI_DENSE),
+                                    trajectory_offset_s=args.offset, duration_s=args.duration, seed=args.seed, **extra))
+    if args.motion is not None:
+        args.traj, args.offset = args.motion, 0.0
+        return synthesize(SimConfig(rig="tumvi", size=(args.size, args.size), motion=args.motion,
+                                    duration_s=args.duration, seed=args.seed, **extra), render=not args.lazy)
+    from bamf_jax.data import data_path
+
+    gt = data_path(f"tumvi/groundtruth/dataset-{args.traj}_512_16.csv")
+    return synthesize(SimConfig(rig="tumvi", size=(args.size, args.size), trajectory=str(gt),
+                                trajectory_offset_s=args.offset, duration_s=args.duration, seed=args.seed,
+                                **extra), render=not args.lazy)
+
+
+# The held-out loop-closure suite (issue 28): four real TUM-VI room trajectories (room1, on which
+# the backend was tuned, left out) x two simulator seeds, and one Hilti exp06 stretch; 60 s each
+# at 128², DIS. Tuning uses room2 and room3 only; room4, room5 and Hilti are reported apart.
+SUITE = [("tumvi", traj, seed, split) for traj, split in (("room2", "tune"), ("room3", "tune"), ("room4", "heldout"),
+                                                           ("room5", "heldout")) for seed in (1, 2)]
+SUITE.append(("hilti", "exp06", 1, "heldout"))
+
+
+def run_suite(args, backend_kw: dict, slam_kw: dict, modes: list[str]) -> None:
+    """Every sequence of ``SUITE`` in ``args.suite``'s split(s), each mode on each, one row per
+    (sequence, mode) appended as it ends (a long suite can be resumed from the rows: ``--skip-done``);
+    then per-sequence ATE ratios, medians per split, and the loop labels' precision and recall."""
+    import copy
+
+    log = Path(args.log)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    prov = provenance()
+    done = set()
+    if args.skip_done and log.is_file():
+        for ln in log.read_text().splitlines():
+            r = json.loads(ln)
+            if r.get("suite") and r.get("commit") == prov["commit"]:
+                done.add((r["rig"], r["traj"], r["seed"], r["mode"]))
+    chosen = [x for x in SUITE if args.suite == "all" or x[3] == args.suite][: args.suite_first]
+    for rig, traj, seed, split in chosen:
+        todo = [m for m in modes if (rig, traj, seed, m) not in done]
+        if not todo:
+            continue
+        a = copy.copy(args)
+        a.rig, a.traj, a.seed, a.motion, a.blockage = rig, traj, seed, None, None
+        a.offset, a.duration = args.suite_offset, args.suite_duration
+        syn = make_sequence(a)
+        path = float(np.sum(np.linalg.norm(np.diff(syn.frame_ground_truth.wxyz_xyz[:, 4:], axis=0), axis=1)))
+        for m in todo:
+            print(f"[suite] {rig} {traj} seed {seed} ({split}): {m}", file=sys.stderr, flush=True)
+            r = run_mode(syn, m, a.size, args.progress, rig, backend_kw, slam_kw, args.flow)
+            r.update(suite=True, split=split, rig=rig, flow=args.flow, backend_kw=backend_kw if "slam" in m else None,
+                     slam_kw=slam_kw, traj=traj, offset_s=a.offset, duration_s=a.duration, size=a.size, seed=seed,
+                     path_m=path, lazy=False, blockage=None, **prov)
+            with open(log, "a") as f:
+                f.write(json.dumps(r, default=float) + "\n")
+    summarize_suite(log, prov["commit"])
+
+
+def summarize_suite(log: Path, commit: str) -> None:
+    """Per sequence: VO, VO-SLAM, VIO, SLAM frame ATE and the SLAM / odometry ratios; medians per
+    split; the loop labels (SLAM modes) pooled: precision, recall, wrong loops."""
+    rows = [json.loads(ln) for ln in log.read_text().splitlines() if ln.strip()]
+    rows = [r for r in rows if r.get("suite") and r.get("commit") == commit]
+    seqs: dict = {}
+    for r in rows:
+        seqs.setdefault((r["split"], r["rig"], r["traj"], r["seed"]), {})[r["mode"]] = r
+    print("\n| split | sequence | seed | VO | VO-SLAM | VIO | SLAM | VO-SLAM / VO | SLAM / VIO | loops (cand.) | precision |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    ratios: dict = {}
+    acc = cor = 0
+    for (split, rig, traj, seed), m in sorted(seqs.items()):
+        ate = {k: (100 * m[k]["ate_m"] if k in m else None) for k in ("vo", "vo-slam", "vio", "slam")}
+        r1 = ate["vo-slam"] / ate["vo"] if ate["vo"] and ate["vo-slam"] is not None else None
+        r2 = ate["slam"] / ate["vio"] if ate["vio"] and ate["slam"] is not None else None
+        ratios.setdefault(split, []).append((r1, r2))
+        lab = [m[k]["loop_labels"] for k in ("vo-slam", "slam") if k in m]
+        a_, c_ = sum(x["accepted"] for x in lab), sum(x["accepted_correct"] for x in lab)
+        acc, cor = acc + a_, cor + c_
+        loops = " / ".join(f"{x['accepted']} ({x['candidates']})" for x in lab) or "–"
+        fmt = lambda v, u="": "–" if v is None else f"{v:.2f}{u}"  # noqa: E731
+        print(f"| {split} | {rig} {traj} | {seed} | {fmt(ate['vo'], ' cm')} | {fmt(ate['vo-slam'], ' cm')} | "
+              f"{fmt(ate['vio'], ' cm')} | {fmt(ate['slam'], ' cm')} | {fmt(r1, 'x')} | {fmt(r2, 'x')} | {loops} | "
+              f"{fmt(c_ / a_ if a_ else None)} |")
+    for split, rr in sorted(ratios.items()):
+        v1 = [x for x, _ in rr if x is not None]
+        v2 = [y for _, y in rr if y is not None]
+        print(f"{split}: median VO-SLAM / VO {np.median(v1) if v1 else float('nan'):.2f}x (max "
+              f"{max(v1) if v1 else float('nan'):.2f}x), median SLAM / VIO {np.median(v2) if v2 else float('nan'):.2f}x "
+              f"(max {max(v2) if v2 else float('nan'):.2f}x), {len(rr)} sequences")
+    print(f"loop precision over the suite: {cor}/{acc} = {cor / acc if acc else float('nan'):.3f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rig", choices=("tumvi", "hilti"), default="tumvi",
@@ -207,6 +404,15 @@ def main() -> None:
     ap.add_argument("--capture", default=None, metavar="PATH",
                     help="pickle the keyframe store, loops and ground truth as the final BA of the (last) SLAM mode "
                          "gets them, for offline replays of the backend (benchmarks/bench_pgo_replay.py)")
+    ap.add_argument("--suite", default=None, choices=("tune", "heldout", "all"),
+                    help="the held-out loop-closure suite (SUITE: 4 TUM-VI rooms x 2 seeds + Hilti, 60 s each) "
+                         "instead of one sequence; rows get suite/split fields; a summary table at the end")
+    ap.add_argument("--suite-duration", type=float, default=60.0)
+    ap.add_argument("--suite-offset", type=float, default=10.0)
+    ap.add_argument("--skip-done", action="store_true",
+                    help="with --suite: skip (sequence, mode) pairs that already have a row of this commit in --log")
+    ap.add_argument("--summary", action="store_true", help="with --suite: only print the summary of --log's rows")
+    ap.add_argument("--suite-first", type=int, default=None, help="with --suite: only the split's first N sequences")
     ap.add_argument("--pgo-scaling", action="store_true",
                     help="only the BA's cost against the number of keyframes (pcg vs dense Cholesky)")
     args = ap.parse_args()
@@ -227,29 +433,15 @@ def main() -> None:
     if bad:
         raise SystemExit(f"--modes: unknown {bad}; choose from {sorted(MODES)}")
     from bamf_jax.commands._common import enable_compilation_cache
-    from bamf_jax.sim import SimConfig, synthesize
 
     enable_compilation_cache()
-    extra = {}
-    if args.blockage:
-        b0, b1 = (float(x) for x in args.blockage.split(","))
-        cams = 4 if args.rig == "hilti" else 2
-        extra["blockage"] = tuple((c, b0, b1) for c in range(cams))
-    if args.rig == "hilti":
-        args.traj = "exp06"
-        syn = synthesize(SimConfig(rig="hilti2022_4cam", size=(args.size, args.size * 3 // 4), trajectory=str(HILTI_DENSE),
-                                   trajectory_offset_s=args.offset, duration_s=args.duration, seed=args.seed, **extra))
-    elif args.motion is not None:
-        args.traj, args.offset = args.motion, 0.0
-        syn = synthesize(SimConfig(rig="tumvi", size=(args.size, args.size), motion=args.motion,
-                                   duration_s=args.duration, seed=args.seed, **extra), render=not args.lazy)
-    else:
-        from bamf_jax.data import data_path
-
-        gt = data_path(f"tumvi/groundtruth/dataset-{args.traj}_512_16.csv")
-        syn = synthesize(SimConfig(rig="tumvi", size=(args.size, args.size), trajectory=str(gt),
-                                   trajectory_offset_s=args.offset, duration_s=args.duration, seed=args.seed,
-                                   **extra), render=not args.lazy)
+    if args.suite and args.summary:
+        summarize_suite(Path(args.log), provenance()["commit"])
+        return
+    if args.suite:
+        run_suite(args, backend_kw, slam_kw, modes)
+        return
+    syn = make_sequence(args)
     path = float(np.sum(np.linalg.norm(np.diff(syn.frame_ground_truth.wxyz_xyz[:, 4:], axis=0), axis=1)))
     if args.capture:
         capture_final_ba(args.capture, syn)

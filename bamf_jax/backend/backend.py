@@ -105,6 +105,11 @@ class Backend:
         self.loops: list[Loop] = []
         self.rejected: dict[str, int] = {}
         self.candidates = 0
+        # One row per verified candidate (``candidate_rows``): the keyframes, the detector, the
+        # outcome, and the refined relative pose where the refinement got that far, so that a
+        # benchmark can label each against the ground truth (loop precision and recall).
+        self.candidate_log: list[dict] = []
+        self._outcome: dict = {}
         self.imu_bridged = 0  # chain links the gate took from the IMU (no relative-pose factor)
         self.candidates_by = {"frame_distance": 0, "appearance": 0}
         self.gate_d2: list[float] = []
@@ -195,8 +200,10 @@ class Backend:
                                     min_inliers=cfg.pnp_min_inliers)
             self.timing["retrieval"] += time.perf_counter() - t0
             if "T_ab" not in pose:
+                self._log_candidate(a, b, "appearance", float(self._last_d[a]))
                 self._reject("appearance/" + pose["reason"])
                 continue
+            self._log_candidate(a, b, "appearance", float(self._last_d[a]))
             if self._verify(a, b, float(self._last_d[a]), T_b=host_se3.compose(st.T_w_b[a], pose["T_ab"]), detector="appearance",
                             score=float(eta[a])):
                 return True
@@ -223,16 +230,25 @@ class Backend:
             tried += 1
             self.candidates += 1
             self.candidates_by["frame_distance"] += 1
+            self._log_candidate(a, b, "frame_distance", float(d[a]))
             ok = self._verify(a, b, float(d[a]))
             accepted |= ok
             if ok:
                 break
         return accepted
 
+    def _log_candidate(self, a: int, b: int, detector: str, distance: float) -> None:
+        """A new row of ``candidate_log``; ``_reject``, the refinement and the acceptance fill it."""
+        st = self.store
+        self._outcome = {"key_a": int(st.keys[a]), "key_b": int(st.keys[b]), "detector": detector,
+                         "distance_px": distance, "outcome": None, "T_ab": None, "median_residual_px": None}
+        self.candidate_log.append(self._outcome)
+
     def _reject(self, reason: str, detector: str = "frame_distance") -> bool:
         if detector != "frame_distance" and "/" not in reason:
             reason = f"{detector}/{reason}"
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        self._outcome["outcome"] = reason
         return False
 
     def _verify(self, a: int, b: int, dist: float, T_b: np.ndarray | None = None, detector: str = "frame_distance",
@@ -271,6 +287,8 @@ class Backend:
             ref = L.refine_loop(self.rig, T[0], T[1], disps[0], disps[1], ii, jj, ca, cb, corr.target, corr.weight)
             if ref["status"] != 0 or not np.isfinite(ref["median_px"]):
                 return reject("refinement_failed")
+            self._outcome.update(T_ab=np.asarray(ref["T_ab"], np.float64).tolist(),
+                                 median_residual_px=float(ref["median_px"]))
             if ref["median_px"] > cfg.max_residual_px:
                 return reject("residual")
             T_ab_graph = host_se3.compose(host_se3.inverse(st.T_w_b[a]), st.T_w_b[b])
@@ -286,6 +304,7 @@ class Backend:
             self.loops.append(Loop(st.keys[a], st.keys[b], dist, confident, ref["median_px"], d2, ref["T_ab"], ref["cov"],
                                    ref["sigma2"], dict(ii=keys[ii], jj=keys[jj], ca=ca, cb=cb, target=corr.target,
                                                        weight=corr.weight), detector, score))
+            self._outcome["outcome"] = "accepted"
             return True
         finally:
             self.timing["verification"] += time.perf_counter() - t0
@@ -457,6 +476,13 @@ class Backend:
             "retrieval": None if self.vocab is None else {"vocabulary_words": self.vocab.size,
                                                           "vocabulary": self.vocab.source},
         }
+
+    def candidate_rows(self) -> list[dict]:
+        """Every verified loop candidate: ``key_a``, ``key_b``, ``detector``, ``distance_px``,
+        ``outcome`` ("accepted" or the rejection reason, as in ``loops_rejected``), ``T_ab``
+        (the refined relative pose, wxyz_xyz in the map's units; None if the refinement did not
+        run or failed) and ``median_residual_px``."""
+        return [dict(r) for r in self.candidate_log]
 
     def loop_rows(self) -> list[dict]:
         return [{"key_a": lp.key_a, "key_b": lp.key_b, "distance_px": lp.distance, "confident": lp.confident,

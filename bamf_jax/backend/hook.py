@@ -55,6 +55,11 @@ class BackendHook:
         return [{**row, "t_a_ns": int(seq.frame_ts_ns[row["key_a"]]), "t_b_ns": int(seq.frame_ts_ns[row["key_b"]])}
                 for row in self.backend.loop_rows()]
 
+    def candidates(self, seq: Sequence) -> list[dict]:
+        """Every verified loop candidate (``Backend.candidate_rows``) with its keyframes' stamps."""
+        return [{**row, "t_a_ns": int(seq.frame_ts_ns[row["key_a"]]), "t_b_ns": int(seq.frame_ts_ns[row["key_b"]])}
+                for row in self.backend.candidate_rows()]
+
 
 def attach(cfg: BackendConfig | None):
     """The hook factory for ``slam.run(..., hook=attach(cfg))``; None (odometry) for None."""

@@ -37,6 +37,7 @@ class RunResult:
     relative_poses: list  # RelativePose of every keyframe to each newer keyframe it shared edges with
     state: object  # the final SlamState (device)
     loops: list | None = None  # accepted loops (hooks that close loops), dicts of ``Backend.loop_rows``
+    loop_candidates: list | None = None  # every verified candidate, dicts of ``Backend.candidate_rows``
 
 
 @dataclasses.dataclass
@@ -178,4 +179,6 @@ def summarize(seq: Sequence, model: SlamModel, prep: Prepared, flow: str, rec: R
         "config": dataclasses.asdict(prep.cfg),
     }
     loops = None if hook is None else hook.loops(seq)
-    return RunResult(traj, keyframes, points, colors, stats, rec.relative_poses, state, loops)
+    candidates = getattr(hook, "candidates", None)
+    return RunResult(traj, keyframes, points, colors, stats, rec.relative_poses, state, loops,
+                     None if candidates is None else candidates(seq))

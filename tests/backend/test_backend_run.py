@@ -59,6 +59,31 @@ def test_slam_run_closes_loops_and_reports_them(runs, syn, tmp_path):
     assert "loops.txt" not in bamf_jax.io.write_outputs(odo, tmp_path / "odo")
 
 
+def test_every_candidate_is_logged_and_the_accepted_ones_match_the_truth(runs, syn):
+    """``RunResult.loop_candidates`` (issue 28's loop labels): one row per verified candidate,
+    outcomes that add up to the backend's counts, the accepted ones the loops; labelled from the
+    simulator's exact poses (``bench_slam.label_candidates``), every accepted loop's refined
+    relative pose is within the correctness bounds (exact correspondences here)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    from bench_slam import label_candidates
+
+    _, slam = runs
+    b, cands = slam.stats["backend"], slam.loop_candidates
+    assert len(cands) == b["loop_candidates"]
+    outcomes = [c["outcome"] for c in cands]
+    assert outcomes.count("accepted") == b["loops_accepted"]
+    assert {o: outcomes.count(o) for o in set(outcomes) - {"accepted"}} == b["loops_rejected"]
+    acc = [(c["key_a"], c["key_b"]) for c in cands if c["outcome"] == "accepted"]
+    assert acc == [(lp["key_a"], lp["key_b"]) for lp in slam.loops]
+    assert all(c["T_ab"] is not None for c in cands if c["outcome"] in ("accepted", "residual", "chi2_gate"))
+    lab = label_candidates(cands, syn, 1.0)
+    assert lab["accepted"] == len(slam.loops) and lab["precision"] == 1.0, lab
+    assert all(r["true_loop"] for r in lab["rows"] if r["outcome"] == "accepted")
+
+
 def test_slam_result_does_not_depend_on_the_chunk(runs, syn):
     """The backend acts on each retired keyframe right after the frame that retired it (the
     scan halts there), so the chunk size only changes how many frames a device call holds:
