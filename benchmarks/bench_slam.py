@@ -322,6 +322,16 @@ def run_suite(args, backend_kw: dict, slam_kw: dict, modes: list[str]) -> None:
         todo = [m for m in modes if (rig, traj, seed, m) not in done]
         if not todo:
             continue
+        # Free the last sequence's compiled programs (the persistent cache reloads them): one
+        # process compiling every mode of every sequence ran out of memory mappings (XLA's CPU
+        # backend maps each kernel; "LLVM ERROR: Unable to allocate section memory" at the ninth
+        # sequence's VO-SLAM, vm.max_map_count 65530).
+        import gc
+
+        import jax
+
+        jax.clear_caches()
+        gc.collect()
         a = copy.copy(args)
         a.rig, a.traj, a.seed, a.motion, a.blockage = rig, traj, seed, None, None
         a.offset, a.duration = args.suite_offset, args.suite_duration

@@ -13,8 +13,9 @@ partial sets (``complete: false``); a second ends the process at once, nothing p
 Several processes (hosts): ``--coordinator HOST:PORT --num-processes N --process-id I`` start
 ``jax.distributed`` (CPU collectives over gloo). Every process checks every input; process I
 runs the I-th contiguous slice of the sequences on its local devices and publishes them to
-``OUT.part-I`` (a sibling of OUT, on the shared file system); after a barrier over all
-processes, process 0 moves the parts into its own set, writes ``summary.tsv`` for all
+``OUT.part-I`` (a sibling of OUT, on the shared file system, by one rename); process 0 waits
+for every part to appear there (a file-system wait, not a device collective: see
+``_Processes.wait_for_parts``), moves the parts into its own set, writes ``summary.tsv`` for all
 sequences in the order given, and publishes OUT by one rename. Under SLURM the three values
 come from the scheduler (README, "Many sequences on a cluster").
 """
@@ -130,11 +131,28 @@ class _Processes:
         """Where process ``rank`` (> 0) publishes its sequences: a sibling of OUT."""
         return out.with_name(f"{out.name}.part-{self.rank if rank is None else rank}")
 
-    def barrier(self, what: str) -> None:
-        if self.count > 1:
-            from jax.experimental import multihost_utils
+    def wait_for_parts(self, out: Path, stop, poll_s: float = 0.5, say_every_s: float = 10.0) -> list[int]:
+        """Process 0: wait until every other process's part is published (a part appears by one
+        rename, so one whose ``summary.json`` exists is whole), saying which are awaited every
+        ``say_every_s``; returns the ranks whose parts are missing (empty unless a signal,
+        ``stop``, ended the wait). Not a device barrier (``multihost_utils.sync_global_devices``,
+        as before): its gloo context times out when the processes reach it more than 30 s apart
+        (JAX 0.12: "Gloo context initialization failed: DEADLINE_EXCEEDED"; the test's second
+        process waited forever), and the processes of a batch end far apart by design: their
+        slices hold sequences of different lengths. A process that dies ends the job through
+        ``jax.distributed``'s heartbeat, not here."""
+        import time
 
-            multihost_utils.sync_global_devices(f"bamf run-batch: {what}")
+        t0 = said = time.monotonic()
+        while True:
+            missing = [r for r in range(1, self.count) if not (self.part(out, r) / "summary.json").is_file()]
+            if not missing or stop():
+                return missing
+            if time.monotonic() - said >= say_every_s:
+                said = time.monotonic()
+                print(f"bamf run-batch: process 0: waiting for the part(s) of process(es) "
+                      f"{', '.join(map(str, missing))} ({said - t0:.0f} s)", file=sys.stderr, flush=True)
+            time.sleep(poll_s)
 
 
 def _processes(args, n: int) -> _Processes:
@@ -189,6 +207,8 @@ def _publish(args, names, seqs, results, stop, fail, procs: _Processes) -> int:
         parts = [batch]
         if procs.rank == 0:  # the other processes' parts join this set, in the order given
             for r in range(1, procs.count):
+                if r in missing:
+                    continue
                 part = procs.part(out, r)
                 summary = json.loads((part / "summary.json").read_text())
                 for row in summary["sequences"]:
@@ -205,16 +225,22 @@ def _publish(args, names, seqs, results, stop, fail, procs: _Processes) -> int:
         paths["summary.tsv"], paths["summary.json"] = tmp / "summary.tsv", tmp / "summary.json"
         return paths
 
+    missing: list[int] = []
     try:
         if procs.rank > 0:
             publish_outputs(procs.part(out), True, write)
-            procs.barrier("parts published")
             print(f"bamf run-batch: process {procs.rank}: {len(names)} sequences handed to process 0 for {out}")
             return stop.exit_code if stop.signum is not None else 0
-        procs.barrier("parts published")
+        if procs.count > 1:
+            missing = procs.wait_for_parts(out, stop)
         paths = publish_outputs(out, args.overwrite, write)
         for r in range(1, procs.count):
-            shutil.rmtree(procs.part(out, r), ignore_errors=True)
+            if r not in missing:
+                shutil.rmtree(procs.part(out, r), ignore_errors=True)
+        if missing:
+            print(f"bamf run-batch: interrupted while waiting: the sequences of process(es) "
+                  f"{', '.join(map(str, missing))} are not in {out} (their parts, when published, stay beside "
+                  f"it: {procs.part(out, missing[0]).name}, ...)", file=sys.stderr)
     except OSError as e:
         return fail(f"writing {args.out}: {e.strerror or e}; nothing was written", 1)
     listed = [row.split("\t", 1)[0] for row in paths["summary.tsv"].read_text().splitlines()[1:]]

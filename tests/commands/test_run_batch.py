@@ -113,3 +113,32 @@ def test_two_signals_while_the_batch_compiles_exit_143(synth_dir, tmp_path):
     assert code == 143, err[-2000:]
     assert "Traceback" not in err and "second SIGTERM: exiting now" in err, err[-2000:]
     assert not out.exists() and leftover_temporaries(out) == []
+
+
+def test_process_0_waits_for_the_parts_on_the_file_system(tmp_path, capsys):
+    """Process 0 gathers the other processes' parts once each is published (its summary.json
+    exists), however long after its own work they come: a device barrier timed out at 30 s
+    (JAX 0.12's gloo) and left the second process waiting forever. A signal ends the wait with
+    the missing ranks."""
+    import threading
+    import time
+
+    from bamf_jax.commands.run_batch import _Processes
+
+    procs, out = _Processes(0, 3), tmp_path / "out"
+
+    def publish(rank):
+        part = procs.part(out, rank)
+        part.mkdir(parents=True)
+        (part / "summary.json").write_text("{}")
+
+    timers = [threading.Timer(0.4, publish, (2,)), threading.Timer(0.9, publish, (1,))]
+    for t in timers:
+        t.start()
+    t0 = time.monotonic()
+    assert procs.wait_for_parts(out, lambda: False, poll_s=0.05, say_every_s=0.3) == []
+    assert time.monotonic() - t0 >= 0.9
+    err = capsys.readouterr().err
+    assert "process 0: waiting for the part(s) of process(es) 1, 2" in err, err
+    other = tmp_path / "other"
+    assert _Processes(0, 3).wait_for_parts(other, lambda: True) == [1, 2]
