@@ -315,7 +315,7 @@ def run_suite(args, backend_kw: dict, slam_kw: dict, modes: list[str]) -> None:
     if args.skip_done and log.is_file():
         for ln in log.read_text().splitlines():
             r = json.loads(ln)
-            if r.get("suite") and r.get("commit") == prov["commit"]:
+            if r.get("suite") and r.get("commit") in args.suite_commits:
                 done.add((r["rig"], r["traj"], r["seed"], r["mode"]))
     chosen = [x for x in SUITE if args.suite == "all" or x[3] == args.suite][: args.suite_first]
     for rig, traj, seed, split in chosen:
@@ -345,14 +345,14 @@ def run_suite(args, backend_kw: dict, slam_kw: dict, modes: list[str]) -> None:
                      path_m=path, lazy=False, blockage=None, **prov)
             with open(log, "a") as f:
                 f.write(json.dumps(r, default=float) + "\n")
-    summarize_suite(log, prov["commit"])
+    summarize_suite(log, args.suite_commits)
 
 
-def summarize_suite(log: Path, commit: str) -> None:
+def summarize_suite(log: Path, commits: list[str]) -> None:
     """Per sequence: VO, VO-SLAM, VIO, SLAM frame ATE and the SLAM / odometry ratios; medians per
     split; the loop labels (SLAM modes) pooled: precision, recall, wrong loops."""
     rows = [json.loads(ln) for ln in log.read_text().splitlines() if ln.strip()]
-    rows = [r for r in rows if r.get("suite") and r.get("commit") == commit]
+    rows = [r for r in rows if r.get("suite") and r.get("commit") in commits]
     seqs: dict = {}
     for r in rows:
         seqs.setdefault((r["split"], r["rig"], r["traj"], r["seed"]), {})[r["mode"]] = r
@@ -423,6 +423,9 @@ def main() -> None:
                     help="with --suite: skip (sequence, mode) pairs that already have a row of this commit in --log")
     ap.add_argument("--summary", action="store_true", help="with --suite: only print the summary of --log's rows")
     ap.add_argument("--suite-first", type=int, default=None, help="with --suite: only the split's first N sequences")
+    ap.add_argument("--suite-commits", default=None, metavar="C1,C2",
+                    help="with --suite: the commits whose rows --skip-done and the summary take (default: this "
+                         "one); for rows of earlier commits whose benchmarked code is the same")
     ap.add_argument("--pgo-scaling", action="store_true",
                     help="only the BA's cost against the number of keyframes (pcg vs dense Cholesky)")
     args = ap.parse_args()
@@ -445,8 +448,10 @@ def main() -> None:
     from bamf_jax.commands._common import enable_compilation_cache
 
     enable_compilation_cache()
+    if args.suite:
+        args.suite_commits = (args.suite_commits or provenance()["commit"]).split(",")
     if args.suite and args.summary:
-        summarize_suite(Path(args.log), provenance()["commit"])
+        summarize_suite(Path(args.log), args.suite_commits)
         return
     if args.suite:
         run_suite(args, backend_kw, slam_kw, modes)
