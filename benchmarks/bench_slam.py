@@ -129,6 +129,8 @@ def label_candidates(candidates: list[dict], syn, scale: float) -> dict:
         row = {"key_a": c["key_a"], "key_b": c["key_b"], "detector": c["detector"], "outcome": c["outcome"],
                "true_rot_deg": true_deg, "true_t_m": true_m, "true_overlap": overlap,
                "true_loop": bool(overlap >= TRUE_OVERLAP)}
+        if c.get("d2_uninflated") is not None:
+            row["d2_uninflated"] = c["d2_uninflated"]
         if c["T_ab"] is not None:
             row["err_rot_deg"], row["err_t_m"] = _rel_error(np.asarray(c["T_ab"]), T_true, scale)
             row["correct"] = bool(row["err_rot_deg"] < CORRECT_DEG and row["err_t_m"] < CORRECT_M)

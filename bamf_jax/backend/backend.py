@@ -241,7 +241,8 @@ class Backend:
         """A new row of ``candidate_log``; ``_reject``, the refinement and the acceptance fill it."""
         st = self.store
         self._outcome = {"key_a": int(st.keys[a]), "key_b": int(st.keys[b]), "detector": detector,
-                         "distance_px": distance, "outcome": None, "T_ab": None, "median_residual_px": None}
+                         "distance_px": distance, "outcome": None, "T_ab": None, "median_residual_px": None,
+                         "d2_uninflated": None}
         self.candidate_log.append(self._outcome)
 
     def _reject(self, reason: str, detector: str = "frame_distance") -> bool:
@@ -298,6 +299,7 @@ class Backend:
             ok, d2, _ = L.gate(T_ab_graph, ref["T_ab"], L.chain_covariance(chain), ref["cov"], cfg.gate_cov_scale,
                                cfg.gate_prob)
             self.gate_d2.append(d2 / cfg.gate_cov_scale)  # the uninflated d², for calibrating κ
+            self._outcome["d2_uninflated"] = float(d2 / cfg.gate_cov_scale)
             if not ok:
                 return reject("chi2_gate")
             keys = np.array([st.keys[a], st.keys[b]])
@@ -481,7 +483,8 @@ class Backend:
         """Every verified loop candidate: ``key_a``, ``key_b``, ``detector``, ``distance_px``,
         ``outcome`` ("accepted" or the rejection reason, as in ``loops_rejected``), ``T_ab``
         (the refined relative pose, wxyz_xyz in the map's units; None if the refinement did not
-        run or failed) and ``median_residual_px``."""
+        run or failed), ``median_residual_px`` and ``d2_uninflated`` (the χ² gate's statistic
+        before ``gate_cov_scale``; None if the gate did not run)."""
         return [dict(r) for r in self.candidate_log]
 
     def loop_rows(self) -> list[dict]:

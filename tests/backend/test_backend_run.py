@@ -79,6 +79,9 @@ def test_every_candidate_is_logged_and_the_accepted_ones_match_the_truth(runs, s
     acc = [(c["key_a"], c["key_b"]) for c in cands if c["outcome"] == "accepted"]
     assert acc == [(lp["key_a"], lp["key_b"]) for lp in slam.loops]
     assert all(c["T_ab"] is not None for c in cands if c["outcome"] in ("accepted", "residual", "chi2_gate"))
+    assert all(c["d2_uninflated"] is not None for c in cands if c["outcome"] in ("accepted", "chi2_gate"))
+    d2 = [c["d2_uninflated"] for c in cands if c["d2_uninflated"] is not None]  # the gate's own summary
+    assert len(d2) == b["gate_d2_uninflated"]["n"] and np.isclose(np.median(d2), b["gate_d2_uninflated"]["median"])
     lab = label_candidates(cands, syn, 1.0)
     assert lab["accepted"] == len(slam.loops) and lab["precision"] == 1.0, lab
     assert all(r["true_loop"] for r in lab["rows"] if r["outcome"] == "accepted")
