@@ -308,11 +308,10 @@ def run_suite(args, backend_kw: dict, slam_kw: dict, modes: list[str]) -> None:
     """Every sequence of ``SUITE`` in ``args.suite``'s split(s), each mode on each, one row per
     (sequence, mode) appended as it ends (a long suite can be resumed from the rows: ``--skip-done``);
     then per-sequence ATE ratios, medians per split, and the loop labels' precision and recall."""
-    import copy
+    import subprocess
 
     log = Path(args.log)
     log.parent.mkdir(parents=True, exist_ok=True)
-    prov = provenance()
     done = set()
     if args.skip_done and log.is_file():
         for ln in log.read_text().splitlines():
@@ -324,29 +323,24 @@ def run_suite(args, backend_kw: dict, slam_kw: dict, modes: list[str]) -> None:
         todo = [m for m in modes if (rig, traj, seed, m) not in done]
         if not todo:
             continue
-        # Free the last sequence's compiled programs (the persistent cache reloads them): one
-        # process compiling every mode of every sequence ran out of memory mappings (XLA's CPU
-        # backend maps each kernel; "LLVM ERROR: Unable to allocate section memory" at the ninth
-        # sequence's VO-SLAM, vm.max_map_count 65530).
-        import gc
-
-        import jax
-
-        jax.clear_caches()
-        gc.collect()
-        a = copy.copy(args)
-        a.rig, a.traj, a.seed, a.motion, a.blockage = rig, traj, seed, None, None
-        a.offset, a.duration = args.suite_offset, args.suite_duration
-        syn = make_sequence(a)
-        path = float(np.sum(np.linalg.norm(np.diff(syn.frame_ground_truth.wxyz_xyz[:, 4:], axis=0), axis=1)))
-        for m in todo:
-            print(f"[suite] {rig} {traj} seed {seed} ({split}): {m}", file=sys.stderr, flush=True)
-            r = run_mode(syn, m, a.size, args.progress, rig, backend_kw, slam_kw, args.flow)
-            r.update(suite=True, split=split, rig=rig, flow=args.flow, backend_kw=backend_kw if "slam" in m else None,
-                     slam_kw=slam_kw, traj=traj, offset_s=a.offset, duration_s=a.duration, size=a.size, seed=seed,
-                     path_m=path, lazy=False, blockage=None, **prov)
-            with open(log, "a") as f:
-                f.write(json.dumps(r, default=float) + "\n")
+        # Each sequence in a process of its own: one process running every mode of several
+        # sequences ran out of memory mappings (XLA's CPU backend maps each compiled kernel;
+        # "LLVM ERROR: Unable to allocate section memory" after 12 to 18 mode runs, with
+        # jax.clear_caches() between sequences or without; vm.max_map_count 65530).
+        cmd = [sys.executable, __file__, "--rig", rig, "--seed", str(seed), "--offset", str(args.suite_offset),
+               "--duration", str(args.suite_duration), "--size", str(args.size), "--modes", ",".join(todo),
+               "--flow", args.flow, "--log", str(log), "--suite-row", split]
+        if rig == "tumvi":
+            cmd += ["--traj", traj]
+        for kv in args.backend:
+            cmd += ["--backend", kv]
+        for kv in args.slam:
+            cmd += ["--slam", kv]
+        print(f"[suite] {rig} {traj} seed {seed} ({split}): {', '.join(todo)}", file=sys.stderr, flush=True)
+        res = subprocess.run(cmd)
+        if res.returncode:
+            print(f"[suite] {rig} {traj} seed {seed}: exit {res.returncode}; its finished modes have rows",
+                  file=sys.stderr, flush=True)
     summarize_suite(log, args.suite_commits)
 
 
@@ -425,6 +419,7 @@ def main() -> None:
                     help="with --suite: skip (sequence, mode) pairs that already have a row of this commit in --log")
     ap.add_argument("--summary", action="store_true", help="with --suite: only print the summary of --log's rows")
     ap.add_argument("--suite-first", type=int, default=None, help="with --suite: only the split's first N sequences")
+    ap.add_argument("--suite-row", default=None, help=argparse.SUPPRESS)  # one suite sequence (run_suite's child)
     ap.add_argument("--suite-commits", default=None, metavar="C1,C2",
                     help="with --suite: the commits whose rows --skip-done and the summary take (default: this "
                          "one); for rows of earlier commits whose benchmarked code is the same")
@@ -470,6 +465,8 @@ def main() -> None:
         r = run_mode(syn, m, args.size, args.progress, args.rig, backend_kw, slam_kw, args.flow)
         r.update(flow=args.flow, backend_kw=backend_kw if "slam" in m else None, slam_kw=slam_kw, traj=args.traj, offset_s=args.offset, duration_s=args.duration, size=args.size, seed=args.seed,
                  path_m=path, lazy=args.lazy, blockage=args.blockage, **prov)
+        if args.suite_row:
+            r.update(suite=True, split=args.suite_row, rig=args.rig)
         rows.append(r)
         with open(log, "a") as f:
             f.write(json.dumps(r, default=float) + "\n")
