@@ -323,25 +323,24 @@ def run_suite(args, backend_kw: dict, slam_kw: dict, modes: list[str]) -> None:
         todo = [m for m in modes if (rig, traj, seed, m) not in done]
         if not todo:
             continue
-        # Each sequence in a process of its own: one process running every mode of several
-        # sequences ran out of memory mappings (XLA's CPU backend maps each compiled kernel;
-        # "LLVM ERROR: Unable to allocate section memory" after 12 to 18 mode runs, with
-        # jax.clear_caches() between sequences or without; vm.max_map_count 65530).
-        cmd = [sys.executable, __file__, "--rig", rig, "--seed", str(seed), "--offset", str(args.suite_offset),
-               "--duration", str(args.suite_duration), "--size", str(args.size), "--modes", ",".join(todo),
-               "--flow", args.flow, "--log", str(log), "--suite-row", split]
-        if rig == "tumvi":
-            cmd += ["--traj", traj]
-        for kv in args.backend:
-            cmd += ["--backend", kv]
-        for kv in args.slam:
-            cmd += ["--slam", kv]
-        print(f"[suite] {rig} {traj} seed {seed} ({split}): {', '.join(todo)}", file=sys.stderr, flush=True)
-        res = subprocess.run(cmd)
-        if res.returncode:
-            print(f"[suite] {rig} {traj} seed {seed}: exit {res.returncode}; its finished modes have rows",
-                  file=sys.stderr, flush=True)
-    summarize_suite(log, args.suite_commits)
+        # Each (sequence, mode) in a process of its own: one process running several modes ran out
+        # of memory mappings (XLA's CPU backend maps each compiled kernel; "LLVM ERROR: Unable to
+        # allocate section memory" or a segfault after 12 to 18 mode runs with jax.clear_caches()
+        # between sequences, and in the fourth mode of one sequence; vm.max_map_count 65530).
+        for m in todo:
+            cmd = [sys.executable, __file__, "--rig", rig, "--seed", str(seed), "--offset", str(args.suite_offset),
+                   "--duration", str(args.suite_duration), "--size", str(args.size), "--modes", m,
+                   "--flow", args.flow, "--log", str(log), "--suite-row", split]
+            if rig == "tumvi":
+                cmd += ["--traj", traj]
+            for kv in args.backend:
+                cmd += ["--backend", kv]
+            for kv in args.slam:
+                cmd += ["--slam", kv]
+            print(f"[suite] {rig} {traj} seed {seed} ({split}): {m}", file=sys.stderr, flush=True)
+            res = subprocess.run(cmd)
+            if res.returncode:
+                print(f"[suite] {rig} {traj} seed {seed} {m}: exit {res.returncode}, no row", file=sys.stderr, flush=True)
 
 
 def summarize_suite(log: Path, commits: list[str]) -> None:
