@@ -130,14 +130,12 @@ def run(args: argparse.Namespace) -> int:
         for m in seq.warnings:
             print(f"  {m}", file=sys.stderr)
     W, H = seq.calibration.image_size
-    print(f"bamf synth: {len(seq)} frames x {seq.num_cameras} cameras at {W}x{H}, {len(seq.imu)} IMU samples, "
-          f"{cfg.duration_s:g} s -> {out}{' (bag)' if args.bag else ''}", flush=True)
-    t_start = time.perf_counter()
     from bamf_jax.commands._common import StopFlag
 
     # The first signal only sets a flag, polled after each frame (between the renderer's device
     # calls, never inside them); a half-written sequence is worth nothing, so the stop then
-    # raises, the temporary folder goes, and `bamf` exits 130/143. A second signal aborts.
+    # raises, the temporary folder goes, and `bamf` exits 130/143. A second signal aborts. The
+    # flag is up before the header line, so a signal after that line always takes this path.
     stop = StopFlag("bamf synth", then="removing what was written (a partial sequence is not kept)",
                     kept="nothing was written")
 
@@ -150,10 +148,14 @@ def run(args: argparse.Namespace) -> int:
     try:
         # One set: the sequence and its sim.json appear together, by one rename (write_sequence
         # publishes the sequence first and adds sim.json after).
-        with stop, atomic_dir(out, overwrite=args.overwrite) as tmp:
-            write_sequence(seq, tmp, bag=args.bag, depth=not args.no_depth, compressed=args.compressed,
-                           overwrite=True, progress=progress)
-            stop.check()  # a signal during the last frame's write or the metadata
+        with stop:
+            print(f"bamf synth: {len(seq)} frames x {seq.num_cameras} cameras at {W}x{H}, {len(seq.imu)} IMU samples, "
+                  f"{cfg.duration_s:g} s -> {out}{' (bag)' if args.bag else ''}", flush=True)
+            t_start = time.perf_counter()
+            with atomic_dir(out, overwrite=args.overwrite) as tmp:
+                write_sequence(seq, tmp, bag=args.bag, depth=not args.no_depth, compressed=args.compressed,
+                               overwrite=True, progress=progress)
+                stop.check()  # a signal during the last frame's write or the metadata
     except ValueError as e:
         return fail(str(e))
     print(f"bamf synth: wrote {out} in {time.perf_counter() - t_start:.1f} s")
