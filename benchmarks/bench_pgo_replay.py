@@ -157,6 +157,8 @@ def replay(blob: dict, kw: dict) -> dict:
     elif loops == "relpose":
         bk.cfg = cfg = dataclasses.replace(cfg, loop_edge_capacity=1)  # no loop's edges fit: all as relative poses
     if max_d2 is not None:
+        # the gate's statistic ÷ κ, as the logged rows of this option used it (the candidates'
+        # ``d2_uninflated`` is the statistic without κ: the gate's × κ)
         bk.loops = [lp for lp in bk.loops if lp.d2 / cfg.gate_cov_scale <= max_d2]
     # Tighter verification thresholds than the run's act as filters on its accepted loops (looser
     # ones cannot be replayed: the rejected candidates were not kept).

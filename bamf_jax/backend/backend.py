@@ -242,7 +242,7 @@ class Backend:
         st = self.store
         self._outcome = {"key_a": int(st.keys[a]), "key_b": int(st.keys[b]), "detector": detector,
                          "distance_px": distance, "outcome": None, "T_ab": None, "median_residual_px": None,
-                         "d2_uninflated": None}
+                         "d2_uninflated": None, "d2_gate": None, "chain_length_m": None, "gate_error": None}
         self.candidate_log.append(self._outcome)
 
     def _reject(self, reason: str, detector: str = "frame_distance") -> bool:
@@ -296,10 +296,16 @@ class Backend:
             chain = self._chain(a, b)
             if chain is None:
                 return reject("no_graph_path")
-            ok, d2, _ = L.gate(T_ab_graph, ref["T_ab"], L.chain_covariance(chain), ref["cov"], cfg.gate_cov_scale,
-                               cfg.gate_prob)
-            self.gate_d2.append(d2 / cfg.gate_cov_scale)  # the uninflated d², for calibrating κ
-            self._outcome["d2_uninflated"] = float(d2 / cfg.gate_cov_scale)
+            length = L.chain_length(chain)
+            drift = None if self.inertial else L.drift_covariance(length, cfg.gate_drift_trans, cfg.gate_drift_rot)
+            cov_graph = L.chain_covariance(chain)
+            ok, d2, _ = L.gate(T_ab_graph, ref["T_ab"], cov_graph, ref["cov"], cfg.gate_cov_scale, cfg.gate_prob, drift)
+            # the statistic with the covariances as the factors state them (no κ, no drift), for calibration
+            d2_raw = L.gate(T_ab_graph, ref["T_ab"], cov_graph, ref["cov"], 1.0, cfg.gate_prob)[1]
+            self.gate_d2.append(d2_raw)
+            self._outcome.update(d2_uninflated=float(d2_raw), d2_gate=float(d2), chain_length_m=length,
+                                 gate_error=host_se3.log(host_se3.compose(host_se3.inverse(T_ab_graph),
+                                                                          ref["T_ab"])).tolist())
             if not ok:
                 return reject("chi2_gate")
             keys = np.array([st.keys[a], st.keys[b]])
@@ -483,8 +489,10 @@ class Backend:
         """Every verified loop candidate: ``key_a``, ``key_b``, ``detector``, ``distance_px``,
         ``outcome`` ("accepted" or the rejection reason, as in ``loops_rejected``), ``T_ab``
         (the refined relative pose, wxyz_xyz in the map's units; None if the refinement did not
-        run or failed), ``median_residual_px`` and ``d2_uninflated`` (the χ² gate's statistic
-        before ``gate_cov_scale``; None if the gate did not run)."""
+        run or failed), ``median_residual_px``; where the gate ran (else None): ``d2_uninflated``
+        (its statistic with the covariances as the factors state them: no ``gate_cov_scale``, no
+        drift term), ``d2_gate`` (the statistic the gate tested), ``chain_length_m`` (the path
+        length of the chain from a to b) and ``gate_error`` (the 6-vector e, [v, ω])."""
         return [dict(r) for r in self.candidate_log]
 
     def loop_rows(self) -> list[dict]:

@@ -46,6 +46,21 @@ class BackendConfig:
     gate_cov_scale: float = 100.0
     """Inflation of the graph's and the loop's covariances in the gate: σ̂²H⁻¹ holds the depths
     fixed and is overconfident for drift (see the backend docs for the measured d² values)."""
+    gate_drift_trans: float = 0.02
+    """VO: the χ² gate also allows a drift of the graph's relative pose that grows linearly with
+    the chain's path length L: standard deviation ``gate_drift_trans · L`` per translation axis
+    (``loops.drift_covariance``), added to the κ-inflated covariances. VO drifts systematically
+    (heading and scale), which the chain of per-factor covariances, a sum of independent errors,
+    does not describe: on TUM-VI room2 (60 s, 128², DIS; the tune half of the issue-28 suite)
+    the right loops (refined relative pose within 3° and 10 cm of the truth) differed from the
+    graph's relative pose by up to 0.99 m and 37° over chains of up to 48 m, and the κ gate alone
+    rejected 751 of them, so VO-SLAM stayed at 0.98× VO. Set from those labels (room2 and room3,
+    seed 1, 1269 right loops at the gate): 0.02 m/m and 0.005 rad/m are the smallest values of
+    the grid {0.01, 0.02, 0.03, 0.05} × {0.001, 0.002, 0.005, 0.01} at which every one of them
+    passes; the twin rooms' candidates keep a d² of 52 and more (threshold 22.7), so none is
+    accepted. 0: off. Not in VIO, whose IMU observes scale, roll and pitch."""
+    gate_drift_rot: float = 0.005
+    """VO: the same for the rotation (rad per metre of the chain)."""
     factor_cov_scale: float = 1.0
     """Calibration of the dense-flow factors in the semi-pose-graph BA (relative-pose factors,
     loops as relative poses, loop reprojection edges): their covariance σ̂²H⁻¹ is multiplied by
@@ -143,6 +158,9 @@ class BackendConfig:
             raise ValueError(f"BackendConfig.imu_factors={self.imu_factors!r} must be 'all', 'gaps' or 'none'")
         if self.linear_solver not in ("pcg", "cholesky"):
             raise ValueError(f"BackendConfig.linear_solver={self.linear_solver!r} must be 'pcg' or 'cholesky'")
+        if not (self.gate_drift_trans >= 0 and self.gate_drift_rot >= 0):
+            raise ValueError(f"BackendConfig.gate_drift_trans/rot={self.gate_drift_trans!r}/{self.gate_drift_rot!r} "
+                             "must be >= 0")
         if not self.final_scale_max_sigma > 0:
             raise ValueError(f"BackendConfig.final_scale_max_sigma={self.final_scale_max_sigma!r} must be > 0")
         if not self.factor_cov_scale > 0:

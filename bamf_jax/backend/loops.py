@@ -138,11 +138,24 @@ def chi2_quantile(prob: float, dof: int = 6) -> float:
     return k * (1 - 2 / (9 * k) + z * np.sqrt(2 / (9 * k))) ** 3
 
 
+def chain_length(chain: list[tuple[np.ndarray, np.ndarray]]) -> float:
+    """The path length (m) of a chain of relative poses: the sum of their translations' norms."""
+    return float(sum(np.linalg.norm(np.asarray(T)[4:]) for T, _ in chain))
+
+
+def drift_covariance(length_m: float, trans_per_m: float, rot_per_m: float) -> np.ndarray:
+    """([v, ω]) covariance of a drift that grows linearly with the distance travelled (a VO
+    scale or heading drift is systematic, not a random walk): standard deviations
+    ``trans_per_m · L`` (m) and ``rot_per_m · L`` (rad) per axis after ``L`` metres."""
+    return np.diag([(trans_per_m * length_m) ** 2] * 3 + [(rot_per_m * length_m) ** 2] * 3)
+
+
 def gate(T_ab_graph: np.ndarray, T_ab_loop: np.ndarray, cov_graph: np.ndarray, cov_loop: np.ndarray,
-         cov_scale: float, prob: float) -> tuple[bool, float, float]:
-    """(accepted, d², threshold) of the χ² gate on the loop's relative pose."""
+         cov_scale: float, prob: float, cov_drift: np.ndarray | None = None) -> tuple[bool, float, float]:
+    """(accepted, d², threshold) of the χ² gate on the loop's relative pose: ``d² = eᵀ S⁻¹ e``
+    with ``S = cov_scale · (Σ_graph + Σ_loop) + Σ_drift``."""
     e = host_se3.log(host_se3.compose(host_se3.inverse(T_ab_graph), T_ab_loop))
-    S = cov_scale * (cov_graph + cov_loop)
+    S = cov_scale * (cov_graph + cov_loop) + (0.0 if cov_drift is None else cov_drift)
     S = 0.5 * (S + S.T) + 1e-18 * np.eye(6)
     d2 = float(e @ np.linalg.solve(S, e))
     thr = chi2_quantile(prob)

@@ -60,6 +60,36 @@ def test_chain_covariance_and_gate_against_monte_carlo():
         assert not L.gate(T_true, host_se3.compose(T_true, host_se3.exp(off)), cov, np.zeros((6, 6)), 1.0, 0.999)[0]
 
 
+def test_gate_with_a_drift_that_grows_with_the_distance():
+    """A chain whose scale drifts (every link's translation 3% long, a systematic error the
+    per-factor covariances do not describe): the κ-inflated gate alone rejects the right loop;
+    with the drift term it accepts it, and a loop that is wrong by a twin room's offset (5 m)
+    over the same chain is still rejected. The drift term's acceptance rate under its own
+    model matches the stated probability (Monte Carlo)."""
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(1)
+        links = [np.concatenate([[1.0, 0, 0, 0], [0.4, *rng.uniform(-0.1, 0.1, 2)]]) for _ in range(40)]  # 16 m along x
+        cov_k = np.diag([1e-6] * 3 + [1e-7] * 3)
+        chain = [(host_se3.compose(T, host_se3.exp(np.zeros(6))), cov_k) for T in links]
+        T_true = _product([T for T, _ in chain])
+        drifted = [(np.concatenate([T[:4], 1.03 * T[4:]]), S) for T, S in chain]
+        T_graph = _product([T for T, _ in drifted])
+        length = L.chain_length(drifted)
+        cov = L.chain_covariance(drifted)
+        assert abs(length - 1.03 * sum(np.linalg.norm(T[4:]) for T in links)) < 1e-9
+        assert not L.gate(T_graph, T_true, cov, np.zeros((6, 6)), 100.0, 0.999)[0]
+        D = L.drift_covariance(length, 0.03, 0.002)
+        np.testing.assert_allclose(np.sqrt(np.diag(D)), [0.03 * length] * 3 + [0.002 * length] * 3)
+        assert L.gate(T_graph, T_true, cov, np.zeros((6, 6)), 100.0, 0.999, D)[0]
+        twin = host_se3.compose(T_true, np.array([1.0, 0, 0, 0, 5.12, 0, 0]))
+        assert not L.gate(T_graph, twin, cov, np.zeros((6, 6)), 100.0, 0.999, D)[0]
+        draws = 4000
+        e = rng.multivariate_normal(np.zeros(6), D + 100.0 * cov, draws)
+        acc = np.mean([L.gate(T_graph, host_se3.compose(T_graph, host_se3.exp(x)), cov, np.zeros((6, 6)), 100.0, 0.9, D)[0]
+                       for x in e])
+        assert abs(acc - 0.9) < 3 * np.sqrt(0.9 * 0.1 / draws) + 0.01, acc
+
+
 def test_chi2_quantile_matches_scipy():
     from scipy.stats import chi2
 
