@@ -129,8 +129,9 @@ def label_candidates(candidates: list[dict], syn, scale: float) -> dict:
         row = {"key_a": c["key_a"], "key_b": c["key_b"], "detector": c["detector"], "outcome": c["outcome"],
                "true_rot_deg": true_deg, "true_t_m": true_m, "true_overlap": overlap,
                "true_loop": bool(overlap >= TRUE_OVERLAP)}
-        if c.get("d2_uninflated") is not None:
-            row["d2_uninflated"] = c["d2_uninflated"]
+        for k in ("d2_uninflated", "d2_gate", "chain_length_m", "gate_error"):
+            if c.get(k) is not None:
+                row[k] = c[k]
         if c["T_ab"] is not None:
             row["err_rot_deg"], row["err_t_m"] = _rel_error(np.asarray(c["T_ab"]), T_true, scale)
             row["correct"] = bool(row["err_rot_deg"] < CORRECT_DEG and row["err_t_m"] < CORRECT_M)
@@ -304,6 +305,13 @@ SUITE = [("tumvi", traj, seed, split) for traj, split in (("room2", "tune"), ("r
 SUITE.append(("hilti", "exp06", 1, "heldout"))
 
 
+def _suite_row_counts(r: dict, commits: list[str], odometry_commits: list[str]) -> bool:
+    """A suite row of one of ``commits``, or an odometry row (VO, VIO: no backend runs) of one of
+    ``odometry_commits`` (for a change that touches only the backend)."""
+    return bool(r.get("suite")) and (r.get("commit") in commits
+                                     or (r.get("mode") in ("vo", "vio") and r.get("commit") in odometry_commits))
+
+
 def run_suite(args, backend_kw: dict, slam_kw: dict, modes: list[str]) -> None:
     """Every sequence of ``SUITE`` in ``args.suite``'s split(s), each mode on each, one row per
     (sequence, mode) appended as it ends (a long suite can be resumed from the rows: ``--skip-done``);
@@ -316,7 +324,7 @@ def run_suite(args, backend_kw: dict, slam_kw: dict, modes: list[str]) -> None:
     if args.skip_done and log.is_file():
         for ln in log.read_text().splitlines():
             r = json.loads(ln)
-            if r.get("suite") and r.get("commit") in args.suite_commits:
+            if _suite_row_counts(r, args.suite_commits, args.suite_odometry_commits):
                 done.add((r["rig"], r["traj"], r["seed"], r["mode"]))
     chosen = [x for x in SUITE if args.suite == "all" or x[3] == args.suite][: args.suite_first]
     for rig, traj, seed, split in chosen:
@@ -341,13 +349,17 @@ def run_suite(args, backend_kw: dict, slam_kw: dict, modes: list[str]) -> None:
             res = subprocess.run(cmd)
             if res.returncode:
                 print(f"[suite] {rig} {traj} seed {seed} {m}: exit {res.returncode}, no row", file=sys.stderr, flush=True)
+    summarize_suite(log, args.suite_commits, args.suite_odometry_commits)
 
 
-def summarize_suite(log: Path, commits: list[str]) -> None:
+def summarize_suite(log: Path, commits: list[str], odometry_commits: list[str] = ()) -> None:
     """Per sequence: VO, VO-SLAM, VIO, SLAM frame ATE and the SLAM / odometry ratios; medians per
-    split; the loop labels (SLAM modes) pooled: precision, recall, wrong loops."""
+    split; the loop labels (SLAM modes) pooled: precision, recall, wrong loops. Rows of
+    ``commits`` (a later row of a (sequence, mode) replaces an earlier one), VO and VIO rows also
+    of ``odometry_commits``."""
     rows = [json.loads(ln) for ln in log.read_text().splitlines() if ln.strip()]
-    rows = [r for r in rows if r.get("suite") and r.get("commit") in commits]
+    rows = [r for r in rows if _suite_row_counts(r, commits, odometry_commits)]
+    rows.sort(key=lambda r: r.get("commit") in commits)  # rows of ``commits`` last: they win
     seqs: dict = {}
     for r in rows:
         seqs.setdefault((r["split"], r["rig"], r["traj"], r["seed"]), {})[r["mode"]] = r
@@ -422,6 +434,9 @@ def main() -> None:
     ap.add_argument("--suite-commits", default=None, metavar="C1,C2",
                     help="with --suite: the commits whose rows --skip-done and the summary take (default: this "
                          "one); for rows of earlier commits whose benchmarked code is the same")
+    ap.add_argument("--suite-odometry-commits", default="", metavar="C1,C2",
+                    help="with --suite: also take VO and VIO rows (which run no backend) of these commits, for a "
+                         "change to the backend alone")
     ap.add_argument("--pgo-scaling", action="store_true",
                     help="only the BA's cost against the number of keyframes (pcg vs dense Cholesky)")
     args = ap.parse_args()
@@ -446,8 +461,9 @@ def main() -> None:
     enable_compilation_cache()
     if args.suite:
         args.suite_commits = (args.suite_commits or provenance()["commit"]).split(",")
+        args.suite_odometry_commits = [c for c in args.suite_odometry_commits.split(",") if c]
     if args.suite and args.summary:
-        summarize_suite(Path(args.log), args.suite_commits)
+        summarize_suite(Path(args.log), args.suite_commits, args.suite_odometry_commits)
         return
     if args.suite:
         run_suite(args, backend_kw, slam_kw, modes)
