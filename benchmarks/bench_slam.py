@@ -352,12 +352,13 @@ def run_suite(args, backend_kw: dict, slam_kw: dict, modes: list[str]) -> None:
     summarize_suite(log, args.suite_commits, args.suite_odometry_commits)
 
 
-def summarize_suite(log: Path, commits: list[str], odometry_commits: list[str] = ()) -> None:
+def summarize_suite(log: Path | list[Path], commits: list[str], odometry_commits: list[str] = ()) -> None:
     """Per sequence: VO, VO-SLAM, VIO, SLAM frame ATE and the SLAM / odometry ratios; medians per
     split; the loop labels (SLAM modes) pooled: precision, recall, wrong loops. Rows of
     ``commits`` (a later row of a (sequence, mode) replaces an earlier one), VO and VIO rows also
     of ``odometry_commits``."""
-    rows = [json.loads(ln) for ln in log.read_text().splitlines() if ln.strip()]
+    logs = log if isinstance(log, list) else [log]
+    rows = [json.loads(ln) for lg in logs for ln in lg.read_text().splitlines() if ln.strip()]
     rows = [r for r in rows if _suite_row_counts(r, commits, odometry_commits)]
     rows.sort(key=lambda r: r.get("commit") in commits)  # rows of ``commits`` last: they win
     seqs: dict = {}
@@ -428,7 +429,8 @@ def main() -> None:
     ap.add_argument("--suite-offset", type=float, default=10.0)
     ap.add_argument("--skip-done", action="store_true",
                     help="with --suite: skip (sequence, mode) pairs that already have a row of this commit in --log")
-    ap.add_argument("--summary", action="store_true", help="with --suite: only print the summary of --log's rows")
+    ap.add_argument("--summary", action="store_true",
+                    help="with --suite: only print the summary of --log's rows (--log A,B: of several logs)")
     ap.add_argument("--suite-first", type=int, default=None, help="with --suite: only the split's first N sequences")
     ap.add_argument("--suite-row", default=None, help=argparse.SUPPRESS)  # one suite sequence (run_suite's child)
     ap.add_argument("--suite-commits", default=None, metavar="C1,C2",
@@ -463,7 +465,8 @@ def main() -> None:
         args.suite_commits = (args.suite_commits or provenance()["commit"]).split(",")
         args.suite_odometry_commits = [c for c in args.suite_odometry_commits.split(",") if c]
     if args.suite and args.summary:
-        summarize_suite(Path(args.log), args.suite_commits, args.suite_odometry_commits)
+        # --summary reads several logs, comma-separated, in order (a later row wins)
+        summarize_suite([Path(x) for x in args.log.split(",")], args.suite_commits, args.suite_odometry_commits)
         return
     if args.suite:
         run_suite(args, backend_kw, slam_kw, modes)
