@@ -57,8 +57,8 @@ class BackendConfig:
     rejected 751 of them, so VO-SLAM stayed at 0.98× VO. Set from those labels (room2 and room3,
     seed 1, 1269 right loops at the gate): 0.02 m/m and 0.005 rad/m are the smallest values of
     the grid {0.01, 0.02, 0.03, 0.05} × {0.001, 0.002, 0.005, 0.01} at which every one of them
-    passes; the twin rooms' candidates keep a d² of 52 and more (threshold 22.7), so none is
-    accepted. 0: off. Not in VIO, whose IMU observes scale, roll and pitch."""
+    passes; in the twin rooms none is accepted still, nor on the 60 s corridor walk
+    (``benchmarks/logs/issue28/``). 0: off. Not in VIO, whose IMU observes scale, roll and pitch."""
     gate_drift_rot: float = 0.005
     """VO: the same for the rotation (rad per metre of the chain)."""
     factor_cov_scale: float = 1.0
